@@ -50,13 +50,13 @@ def test_predict_shapes_deterministic_mean_and_sampling(fitted_ensemble):
     assert mean_obs.dtype == np.float32
     again, _, _ = fitted_ensemble.predict(obs, actions, deterministic=True)
     np.testing.assert_array_equal(mean_obs, again)
-    single_obs, single_r, single_u = fitted_ensemble.predict(obs[0], actions[0], deterministic=True)
+    single_obs, single_r, _ = fitted_ensemble.predict(obs[0], actions[0], deterministic=True)
     assert single_obs.shape == (OBS_DIM,) and np.ndim(single_r) == 0
     np.testing.assert_allclose(single_obs, mean_obs[0], rtol=1e-5, atol=1e-6)
 
     g1, g2 = th.Generator().manual_seed(5), th.Generator().manual_seed(5)
-    s1, r1, _ = fitted_ensemble.predict(obs, actions, generator=g1)
-    s2, r2, _ = fitted_ensemble.predict(obs, actions, generator=g2)
+    s1, _, _ = fitted_ensemble.predict(obs, actions, generator=g1)
+    s2, _, _ = fitted_ensemble.predict(obs, actions, generator=g2)
     np.testing.assert_array_equal(s1, s2)
     s3, _, _ = fitted_ensemble.predict(obs, actions, generator=g1)
     assert not np.array_equal(s1, s3)

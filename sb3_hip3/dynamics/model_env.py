@@ -140,9 +140,8 @@ class ModelEnvVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
         obs = self._obs
-        actions = np.clip(
-            np.asarray(self._actions, dtype=np.float32).reshape(self.num_envs, -1), self.action_space.low, self.action_space.high
-        )
+        low, high = self.action_space.low, self.action_space.high
+        actions = np.clip(np.asarray(self._actions, dtype=np.float32).reshape(self.num_envs, -1), low, high)
         self._actions = None
         next_obs, rewards, uncertainty = self.ensemble.predict(
             obs, actions, deterministic=self.deterministic, generator=self._generator
@@ -184,9 +183,9 @@ class ModelEnvVecEnv(VecEnv):
         """Set an attribute of the shared model env (it cannot differ between sub-envs)."""
         setattr(self, attr_name, value)
 
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **kwargs: Any) -> list[Any]:
         method = getattr(self, method_name)
-        return [method(*method_args, **method_kwargs) for _ in self._get_indices(indices)]
+        return [method(*method_args, **kwargs) for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
