@@ -1,0 +1,21 @@
+"""sb3_hip3: HiP3 (Hierarchical Pareto Policy Pool) and MOSAIC for Stable-Baselines3."""
+
+import os
+
+from sb3_hip3.common.scores import normalized_score
+from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble, get_termination_fn
+from sb3_hip3.envs import novel_env_id, register_novel_envs
+
+# Read version from file
+version_file = os.path.join(os.path.dirname(__file__), "version.txt")
+with open(version_file) as file_handler:
+    __version__ = file_handler.read().strip()
+
+__all__ = [
+    "ModelEnvVecEnv",
+    "ProbabilisticEnsemble",
+    "get_termination_fn",
+    "normalized_score",
+    "novel_env_id",
+    "register_novel_envs",
+]
