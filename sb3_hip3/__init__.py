@@ -5,6 +5,7 @@ import os
 from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble, get_termination_fn
 from sb3_hip3.envs import novel_env_id, register_novel_envs
+from sb3_hip3.mosaic import MOSAIC
 
 # Read version from file
 version_file = os.path.join(os.path.dirname(__file__), "version.txt")
@@ -12,6 +13,7 @@ with open(version_file) as file_handler:
     __version__ = file_handler.read().strip()
 
 __all__ = [
+    "MOSAIC",
     "ModelEnvVecEnv",
     "ProbabilisticEnsemble",
     "get_termination_fn",

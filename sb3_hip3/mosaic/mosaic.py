@@ -1,0 +1,428 @@
+"""MOSAIC: Multi-Objective Soft Actor-CritIC (HiP3 Algorithm 2), SB3's SAC with two objectives and a constraint."""
+
+from collections.abc import Sequence
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.sac import SAC
+from torch.nn import functional as F
+
+from sb3_hip3.common.mgda import min_norm_weights_from_gram
+from sb3_hip3.mosaic.buffers import MultiObjectiveReplayBuffer, MultiObjectiveReplayBufferSamples
+from sb3_hip3.mosaic.policies import MlpPolicy, MOSAICPolicy
+
+SelfMOSAIC = TypeVar("SelfMOSAIC", bound="MOSAIC")
+
+#: Stage codes logged as ``train/stage``: its mean over a log interval is the fraction of ascent steps.
+CORRECTION, ASCENT = 0, 1
+
+#: ``cos(10 deg)``: the default target region is a cone of +-10 degrees around the reference vector.
+DEFAULT_CONSTRAINT_THRESHOLD = float(np.cos(np.deg2rad(10.0)))
+
+SIMILARITIES = ("cosine", "kl")
+
+
+def alignment(objectives: th.Tensor, reference_vector: th.Tensor, similarity: str = "cosine") -> th.Tensor:
+    """
+    Psi(J, v): how well the normalized objective vector points along the reference vector (differentiable in J).
+
+    :param objectives: normalized objectives ``(J_r, J_u)``, shape (2,).
+    :param reference_vector: v, shape (2,), positive components.
+    :param similarity: ``"cosine"``: ``cos(J, v)`` in [-1, 1], 1 when aligned (the paper's Section 4.1).
+        ``"kl"``: P3's ``-KL(p || uniform)`` with ``p = (J / v) / sum(J / v)``, in [-log 2, 0], 0 when aligned.
+    :return: scalar tensor.
+    """
+    if similarity == "cosine":
+        return F.cosine_similarity(objectives, reference_vector, dim=0, eps=1e-8)
+    ratio = th.clamp(objectives / reference_vector, min=1e-8)
+    p = ratio / ratio.sum()
+    return -(p * th.log(p * p.numel())).sum()
+
+
+def correction_weights(objectives: np.ndarray, reference_vector: np.ndarray) -> np.ndarray:
+    """
+    Algorithm 2, lines 13-16: ascend the objective that is behind the reference direction.
+
+    :param objectives: normalized ``(J_r, J_u)``.
+    :param reference_vector: ``(v1, v2)``.
+    :return: weights on ``(grad J_r, grad J_u)``: (1, 0) when ``J_r / J_u < v1 / v2``, else (0, 1).
+    """
+    j_r, j_u = objectives
+    v1, v2 = reference_vector
+    # J_r / J_u < v1 / v2 without dividing by a J that may be 0.
+    return np.array([1.0, 0.0]) if j_r * v2 < j_u * v1 else np.array([0.0, 1.0])
+
+
+def ascent_weights(gram: np.ndarray, psi_gradient: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Algorithm 2, lines 18-19: MGDA over ``(J_r, J_u, Psi)`` with grad Psi from the chain rule.
+
+    Psi depends on the policy only through J, so ``grad Psi = a grad J_r + b grad J_u`` with ``(a, b) = dPsi/dJ``:
+    the 3x3 Gram matrix of the three gradients follows from the 2x2 one of ``(grad J_r, grad J_u)``.
+
+    :param gram: (2, 2) Gram matrix of the flattened actor gradients of J_r and J_u.
+    :param psi_gradient: ``(a, b) = dPsi / d(J_r, J_u)``.
+    :return: ``beta`` (3,) on ``(J_r, J_u, Psi)`` from Frank-Wolfe (Eq. 5), and the equivalent weights (2,) on
+        ``(grad J_r, grad J_u)``: ``(beta_r + beta_psi a, beta_u + beta_psi b)``.
+    """
+    chain = np.array([[1.0, 0.0], [0.0, 1.0], [psi_gradient[0], psi_gradient[1]]])
+    beta = min_norm_weights_from_gram(chain @ gram @ chain.T)
+    return beta, beta @ chain
+
+
+class MOSAIC(SAC):
+    """
+    Multi-Objective Soft Actor-CritIC (HiP3, Algorithm 2): SAC that maximises the pair
+    ``J = (J_r, J_u)`` of discounted returns of the model reward r_hat and of ``u_hat = exp(-u / kappa)``,
+    under the constraint ``Psi(J, v) >= psi`` that J points along a reference vector v.
+
+    Each gradient step (``train``) does, in order:
+
+    1. SAC's entropy-coefficient step (``ent_coef="auto"``).
+    2. Both critic pairs (Alg. 2 lines 8-11): ``Q_r`` regresses on r_hat, ``Q_u`` on u_hat, each with its own target
+       networks and optimizer. Their targets carry no entropy bonus: they estimate the two objectives of Eq. 2
+       exactly, so the bounds used to normalize them below hold.
+    3. The objectives on the batch: ``J_k = mean_s min_i Q_k,i(s, a ~ pi(s))`` normalized to [0, 1]:
+       ``J_u_norm = (1 - gamma) J_u`` (u_hat is in (0, 1]) and
+       ``J_r_norm = (J_r - lo) / (hi - lo)`` with ``lo = min(0, r_min) / (1 - gamma)``, ``hi = max(0, r_max) / (1 - gamma)``:
+       the range of any discounted return of rewards in ``[r_min, r_max]`` that may stop (terminate) early.
+       ``(r_min, r_max)`` is ``reward_bounds`` or, when that is None, the range of rewards seen in the replay buffer.
+    4. The actor step. Each objective enters as a soft (entropy-regularised) SAC objective in reward-range units,
+       ``F_r = Q_r / (max(0, r_max) - min(0, r_min)) - alpha log pi`` and ``F_u = Q_u - alpha log pi``, whose gradients
+       are those of ``J_r_norm`` and ``J_u_norm`` up to the common factor ``1 - gamma`` (and the entropy term).
+
+       - Correction stage (lines 12-16), while ``Psi < psi``: plain SAC on the objective that is behind
+         (``J_r / J_u < v1 / v2`` -> F_r, else F_u). One backward pass.
+       - Ascent stage (lines 17-19): MGDA on ``(F_r, F_u, Psi)``: two backward passes give the gradients of F_r and
+         F_u, grad Psi follows from them by the chain rule, Frank-Wolfe (Eq. 5) gives beta, and the actor follows
+         ``sum_k beta_k grad F_k``, a direction that increases all three to first order.
+    5. Polyak update of both target pairs.
+
+    **About psi.** Table 6 gives ``psi = -0.999``. On the paper's cosine scale, and with both normalized objectives
+    in [0, 1], ``cos(J, v) >= 0 > -0.999`` always: the correction stage would never run and every reference vector
+    would train the same MGDA policy. That value makes sense on P3's similarity scale (``similarity="kl"``, 0 when
+    aligned, ``psi = -1e-3`` in P3) only as "almost aligned", where ``-0.999 < -log 2`` still never binds. The default
+    here is ``cos(10 deg) = 0.985``: a +-10 degree cone around v, narrower than the ~17-22 degree spacing of Eq. 3's
+    five reference vectors with (tau_a, tau_b) = (0.1, 0.9), so each v owns its own region of the front. Pass
+    ``constraint_threshold=-0.999`` to reproduce Table 6 literally.
+
+    :param policy: ``"MlpPolicy"`` or a :class:`MOSAICPolicy` subclass.
+    :param env: a VecEnv (or env) whose step infos carry ``info[uncertainty_key]`` (``ModelEnvVecEnv`` does).
+    :param reference_vector: v = (v1, v2) in the normalized objective space, both components positive.
+    :param constraint_threshold: psi, on the scale of ``similarity``.
+    :param kappa: temperature of ``u_hat = exp(-u / kappa)`` (P3 uses 1.5; u is in the model's output units).
+    :param uncertainty_key: info key of the uncertainty u.
+    :param reward_bounds: ``(r_min, r_max)`` of r_hat per step; ``None`` tracks the range seen in the replay buffer.
+    :param similarity: ``"cosine"`` (paper) or ``"kl"`` (P3), see :func:`alignment`.
+    The remaining parameters are SAC's, with the same defaults.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    policy: MOSAICPolicy
+    replay_buffer: MultiObjectiveReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[MOSAICPolicy],
+        env: GymEnv | str,
+        reference_vector: Sequence[float] = (0.5, 0.5),
+        constraint_threshold: float = DEFAULT_CONSTRAINT_THRESHOLD,
+        kappa: float = 1.5,
+        uncertainty_key: str = "uncertainty",
+        reward_bounds: tuple[float, float] | None = None,
+        similarity: str = "cosine",
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        reference = np.asarray(reference_vector, dtype=np.float64)
+        if reference.shape != (2,) or not np.all(reference > 0):
+            raise ValueError(f"reference_vector must be two positive numbers, got {reference_vector!r}")
+        if similarity not in SIMILARITIES:
+            raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
+        if kappa <= 0:
+            raise ValueError(f"kappa must be positive, got {kappa}")
+        if reward_bounds is not None and not reward_bounds[0] <= reward_bounds[1]:
+            raise ValueError(f"reward_bounds must be (r_min, r_max) with r_min <= r_max, got {reward_bounds!r}")
+        if replay_buffer_class is None:
+            replay_buffer_class = MultiObjectiveReplayBuffer
+        if issubclass(replay_buffer_class, MultiObjectiveReplayBuffer):
+            replay_buffer_kwargs = {"uncertainty_key": uncertainty_key, **(replay_buffer_kwargs or {})}
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        self.reference_vector = reference
+        self.constraint_threshold = float(constraint_threshold)
+        self.kappa = float(kappa)
+        self.uncertainty_key = uncertainty_key
+        self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
+        self.similarity = similarity
+        self.tracked_reward_bounds = (0.0, 1.0)
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if not isinstance(self.action_space, spaces.Box):
+            raise ValueError(f"MOSAIC needs a Box action space, got {self.action_space}")
+        self.batch_norm_stats_u = get_parameters_by_name(self.critic_u, ["running_"])
+        self.batch_norm_stats_u_target = get_parameters_by_name(self.critic_u_target, ["running_"])
+
+    def _create_aliases(self) -> None:
+        super()._create_aliases()
+        self.critic_u = self.policy.critic_u
+        self.critic_u_target = self.policy.critic_u_target
+
+    # ------------------------------------------------------------------ the pieces of one gradient step
+
+    def _current_reward_bounds(self) -> tuple[float, float]:
+        if self.reward_bounds is not None:
+            return self.reward_bounds[0], self.reward_bounds[1]
+        # Kept on the model, not only in the buffer, so a loaded model normalizes as the saved one did.
+        if self.replay_buffer is not None and np.isfinite(self.replay_buffer.reward_min):
+            self.tracked_reward_bounds = (self.replay_buffer.reward_min, self.replay_buffer.reward_max)
+        return self.tracked_reward_bounds[0], self.tracked_reward_bounds[1]
+
+    def reward_scale(self) -> float:
+        """``max(0, r_max) - min(0, r_min)``: one step's reward range, the unit in which the actor sees ``Q_r``."""
+        low, high = self._current_reward_bounds()
+        return max(max(0.0, high) - min(0.0, low), 1e-8)
+
+    def normalize_objectives(self, q_r: float | th.Tensor, q_u: float | th.Tensor) -> tuple[Any, Any]:
+        """
+        Map discounted returns ``(J_r, J_u)`` (critic units) into the normalized objective space [0, 1]^2.
+
+        :param q_r: estimate of J_r, the discounted return of r_hat.
+        :param q_u: estimate of J_u, the discounted return of u_hat.
+        :return: ``(J_r_norm, J_u_norm)`` of the same types.
+        """
+        low, _ = self._current_reward_bounds()
+        horizon = 1.0 / (1.0 - self.gamma)
+        return (q_r - min(0.0, low) * horizon) / (self.reward_scale() * horizon), q_u / horizon
+
+    def _entropy_coefficient_step(self, log_prob: th.Tensor) -> tuple[th.Tensor, float | None]:
+        """SAC's temperature: the current alpha and, when it is learned, one step on its loss (Alg. 2 line 20)."""
+        if self.ent_coef_optimizer is None or self.log_ent_coef is None:
+            return self.ent_coef_tensor, None
+        ent_coef = th.exp(self.log_ent_coef.detach())
+        assert isinstance(self.target_entropy, float)
+        ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+        self.ent_coef_optimizer.zero_grad()
+        ent_coef_loss.backward()
+        self.ent_coef_optimizer.step()
+        return ent_coef, ent_coef_loss.item()
+
+    def _critic_step(
+        self,
+        critic: Any,
+        critic_target: Any,
+        rewards: th.Tensor,
+        data: MultiObjectiveReplayBufferSamples,
+        next_actions: th.Tensor,
+    ) -> float:
+        """One TD step of a critic pair on its own reward (Alg. 2 lines 8-9); returns the loss."""
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        with th.no_grad():
+            next_q, _ = th.min(th.cat(critic_target(data.next_observations, next_actions), dim=1), dim=1, keepdim=True)
+            target_q = rewards + (1 - data.dones) * discounts * next_q
+        current_q = critic(data.observations, data.actions)
+        loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
+        assert isinstance(loss, th.Tensor)
+        critic.optimizer.zero_grad()
+        loss.backward()
+        critic.optimizer.step()
+        return loss.item()
+
+    def _policy_objectives(
+        self, observations: th.Tensor, actions_pi: th.Tensor, log_prob: th.Tensor, ent_coef: th.Tensor
+    ) -> tuple[list[th.Tensor], th.Tensor]:
+        """
+        The actor's two soft objectives and the normalized objective vector on a batch.
+
+        :param observations: batch of states (batch, obs_dim).
+        :param actions_pi: reparameterised actions of the current policy on them.
+        :param log_prob: their log-probabilities, shape (batch, 1).
+        :param ent_coef: alpha.
+        :return: ``[F_r, F_u]`` (scalars, differentiable in the actor) and ``J_norm`` (2,), detached.
+        """
+        q_r = th.min(th.cat(self.critic(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
+        q_u = th.min(th.cat(self.critic_u(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
+        entropy_term = ent_coef * log_prob
+        soft_objectives = [(q_r / self.reward_scale() - entropy_term).mean(), (q_u - entropy_term).mean()]
+        j_norm = th.stack(self.normalize_objectives(q_r.mean(), q_u.mean())).detach()
+        return soft_objectives, j_norm
+
+    def _alignment_and_gradient(self, j_norm: th.Tensor, reference: th.Tensor) -> tuple[float, np.ndarray]:
+        """Psi(J, v) and dPsi/dJ (2,), the chain-rule factors that turn grad J into grad Psi."""
+        j_norm = j_norm.detach().requires_grad_(True)
+        psi = alignment(j_norm, reference, self.similarity)
+        psi_gradient = th.autograd.grad(psi, j_norm)[0]
+        return psi.item(), psi_gradient.cpu().numpy().astype(np.float64)
+
+    def _actor_gradients(self, objectives: Sequence[th.Tensor]) -> list[list[th.Tensor]]:
+        """Actor-parameter gradients of each scalar objective, one backward pass each."""
+        parameters = [p for p in self.actor.parameters() if p.requires_grad]
+        gradients = []
+        for i, objective in enumerate(objectives):
+            grads = th.autograd.grad(objective, parameters, retain_graph=i + 1 < len(objectives), allow_unused=True)
+            gradients.append([th.zeros_like(p) if g is None else g for p, g in zip(parameters, grads)])
+        return gradients
+
+    def _actor_step(self, gradients: list[list[th.Tensor]], weights: np.ndarray) -> None:
+        """Ascend ``sum_k weights_k grad F_k`` with the actor's optimizer."""
+        parameters = [p for p in self.actor.parameters() if p.requires_grad]
+        self.actor.optimizer.zero_grad()
+        for i, parameter in enumerate(parameters):
+            parameter.grad = -sum(float(w) * grads[i] for w, grads in zip(weights, gradients))
+        self.actor.optimizer.step()
+
+    # ------------------------------------------------------------------ Algorithm 2
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer, self.critic_u.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+        reference = th.as_tensor(self.reference_vector, dtype=th.float32, device=self.device)
+        logs: dict[str, list[float]] = {key: [] for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "J_r", "J_u")}
+        logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
+
+        for gradient_step in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[assignment]
+            if self.use_sde:
+                self.actor.reset_noise()
+            actions_pi, log_prob = self.actor.action_log_prob(data.observations)
+            log_prob = log_prob.reshape(-1, 1)
+
+            # Temperature (line 20; SAC does it first so the critics and actor see the updated alpha).
+            ent_coef, ent_coef_loss = self._entropy_coefficient_step(log_prob)
+            logs["ent_coef"].append(ent_coef.item())
+            if ent_coef_loss is not None:
+                logs["ent_coef_loss"].append(ent_coef_loss)
+
+            # Critics of r_hat and u_hat (lines 8-11).
+            with th.no_grad():
+                next_actions, _ = self.actor.action_log_prob(data.next_observations)
+            utilities = th.exp(-data.uncertainties / self.kappa)
+            logs["critic_loss"].append(self._critic_step(self.critic, self.critic_target, data.rewards, data, next_actions))
+            logs["critic_u_loss"].append(self._critic_step(self.critic_u, self.critic_u_target, utilities, data, next_actions))
+
+            # Objectives J = (J_r, J_u) on the batch, normalized, and the constraint Psi(J, v) with dPsi/dJ.
+            soft_objectives, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
+            psi, psi_gradient = self._alignment_and_gradient(j_norm, reference)
+            objectives = j_norm.cpu().numpy().astype(np.float64)
+
+            if psi < self.constraint_threshold:
+                # Correction stage (lines 12-16): plain SAC on the objective that lags behind v.
+                stage, weights = CORRECTION, correction_weights(objectives, self.reference_vector)
+                beta = np.append(weights, 0.0)
+                lagging = soft_objectives[int(np.argmax(weights))]
+                actor_loss = -lagging
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+            else:
+                # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi), grad Psi by the chain rule.
+                stage = ASCENT
+                gradients = self._actor_gradients(soft_objectives)
+                flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients])
+                gram = (flat @ flat.T).double().cpu().numpy()
+                beta, weights = ascent_weights(gram, psi_gradient)
+                self._actor_step(gradients, weights)
+                actor_loss = -sum(float(w) * f for w, f in zip(weights, soft_objectives))
+
+            for key, value in zip(("stage", "psi", "beta_r", "beta_u", "beta_psi"), (stage, psi, *beta)):
+                logs[key].append(float(value))
+            logs["J_r"].append(float(objectives[0]))
+            logs["J_u"].append(float(objectives[1]))
+            logs["actor_loss"].append(float(actor_loss.item()))
+
+            if gradient_step % self.target_update_interval == 0:
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.critic_u.parameters(), self.critic_u_target.parameters(), self.tau)
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+                polyak_update(self.batch_norm_stats_u, self.batch_norm_stats_u_target, 1.0)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, values in logs.items():
+            if values:
+                self.logger.record(f"train/{key}", float(np.mean(values)))
+
+    # ------------------------------------------------------------------ evaluation and persistence
+
+    @th.no_grad()
+    def estimate_objectives(self, observations: np.ndarray) -> np.ndarray:
+        """
+        The critics' normalized ``(J_r, J_u)`` of the current (deterministic) policy on the given states.
+
+        :param observations: states, shape (n, obs_dim).
+        :return: array (2,) in the normalized objective space.
+        """
+        self.policy.set_training_mode(False)
+        obs_tensor, _ = self.policy.obs_to_tensor(observations)
+        actions = self.actor(obs_tensor, deterministic=True)
+        q_r = th.min(th.cat(self.critic(obs_tensor, actions), dim=1), dim=1)[0].mean().item()
+        q_u = th.min(th.cat(self.critic_u(obs_tensor, actions), dim=1), dim=1)[0].mean().item()
+        return np.array(self.normalize_objectives(q_r, q_u))
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "critic_u", "critic_u_target"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "critic_u.optimizer"], variables

@@ -1,0 +1,201 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic import mosaic as mosaic_module
+from sb3_hip3.mosaic.mosaic import alignment, ascent_weights, correction_weights
+
+
+class OneStepTradeoffEnv(gym.Env):
+    """
+    One-step task with a closed-form trade-off: reward a, uncertainty 1.5 (a + 1) for a in [-1, 1].
+
+    With gamma = 0, J_r_norm = (a + 1) / 2 rises and J_u_norm = exp(-(a + 1)) falls with a: optimism wants
+    a = 1, pessimism a = -1.
+    """
+
+    observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action):
+        a = float(np.clip(action[0], -1.0, 1.0))
+        return np.zeros(1, dtype=np.float32), a, True, False, {"uncertainty": 1.5 * (a + 1.0)}
+
+
+class NoUncertaintyEnv(OneStepTradeoffEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, _ = super().step(action)
+        return obs, reward, terminated, truncated, {}
+
+
+def make_mosaic(reference_vector=(0.5, 0.5), **kwargs) -> MOSAIC:
+    kwargs = {
+        "gamma": 0.0,
+        "reward_bounds": (-1.0, 1.0),
+        "learning_starts": 64,
+        "batch_size": 64,
+        "ent_coef": "auto_0.1",
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "seed": 0,
+        "device": "cpu",
+        **kwargs,
+    }
+    return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
+
+
+def test_alignment_scales():
+    v = th.tensor([0.3, 0.7])
+    assert alignment(2 * v, v).item() == pytest.approx(1.0)
+    assert alignment(th.tensor([1.0, 0.0]), th.tensor([0.0, 1.0])).item() == pytest.approx(0.0, abs=1e-7)
+    assert alignment(3 * v, v, "kl").item() == pytest.approx(0.0, abs=1e-7)
+    assert -np.log(2) <= alignment(th.tensor([1.0, 1e-6]), v, "kl").item() < -0.5
+
+
+def test_correction_ascends_the_lagging_objective():
+    v = np.array([0.7, 0.3])
+    # J_r / J_u = 0.5 < v1 / v2: the reward objective is behind.
+    np.testing.assert_array_equal(correction_weights(np.array([0.2, 0.4]), v), [1.0, 0.0])
+    np.testing.assert_array_equal(correction_weights(np.array([0.9, 0.1]), v), [0.0, 1.0])
+    np.testing.assert_array_equal(correction_weights(np.array([0.0, 0.0]), v), [0.0, 1.0])
+
+
+def test_ascent_weights_with_chain_rule():
+    # Orthogonal unit gradients and dPsi/dJ = (1, -1): grad Psi = e1 - e2, and the min-norm point of the hull of
+    # e1, e2 and e1 - e2 is 0.6 e2 + 0.4 (e1 - e2) = (0.4, 0.2) (on the segment from e2 to e1 - e2).
+    beta, weights = ascent_weights(np.eye(2), np.array([1.0, -1.0]))
+    np.testing.assert_allclose(beta, [0.0, 0.6, 0.4], atol=1e-6)
+    np.testing.assert_allclose(weights, [0.4, 0.2], atol=1e-6)
+    # Opposed objectives reach the zero direction (a Pareto-stationary point) with finite weights.
+    beta, weights = ascent_weights(np.array([[1.0, -1.0], [-1.0, 1.0]]), np.array([0.5, 0.5]))
+    assert np.isfinite(beta).all() and beta.sum() == pytest.approx(1.0)
+    assert abs(weights[0] - weights[1]) < 1e-6
+
+
+@pytest.mark.parametrize("psi_value, expected_stage", [(0.2, 0.0), (0.8, 1.0)])
+def test_stage_switches_when_psi_crosses_the_threshold(monkeypatch, psi_value, expected_stage):
+    model = make_mosaic(constraint_threshold=0.5)
+    model.learn(100)
+
+    def fixed_alignment(objectives, reference_vector, similarity="cosine"):
+        return 0.0 * objectives.sum() + psi_value
+
+    monkeypatch.setattr(mosaic_module, "alignment", fixed_alignment)
+    model.train(gradient_steps=5, batch_size=32)
+    values = model.logger.name_to_value
+    assert values["train/stage"] == expected_stage
+    assert values["train/psi"] == pytest.approx(psi_value)
+    if expected_stage == 0.0:
+        assert values["train/beta_psi"] == 0.0 and values["train/beta_r"] + values["train/beta_u"] == 1.0
+
+
+def test_literal_table6_threshold_never_corrects():
+    model = make_mosaic(reference_vector=(0.9, 0.1), constraint_threshold=-0.999)
+    model.learn(300)
+    assert model.logger.name_to_value["train/stage"] == 1.0
+
+
+def test_mgda_direction_does_not_decrease_any_objective():
+    model = make_mosaic(reference_vector=(0.8, 0.2), constraint_threshold=-1.0)
+    model.learn(400)
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (128, 1)), dtype=th.float32)
+    reference = th.as_tensor(model.reference_vector, dtype=th.float32)
+    parameters = [p for p in model.actor.parameters() if p.requires_grad]
+    ent_coef = th.exp(model.log_ent_coef.detach())
+
+    # A fixed batch with fixed policy noise: the objectives are deterministic functions of the actor's weights.
+    th.manual_seed(1)
+    actions, log_prob = model.actor.action_log_prob(observations)
+    (f_r, f_u), j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
+    _, psi_gradient = model._alignment_and_gradient(j_norm, reference)
+    g_r, g_u = (th.cat([g.reshape(-1) for g in th.autograd.grad(f, parameters, retain_graph=True)]) for f in (f_r, f_u))
+    gradients = th.stack([g_r, g_u]).double()
+    beta, weights = ascent_weights((gradients @ gradients.T).numpy(), psi_gradient)
+    direction = th.as_tensor(weights) @ gradients
+    g_psi = psi_gradient[0] * g_r.double() + psi_gradient[1] * g_u.double()
+
+    assert beta.sum() == pytest.approx(1.0) and (beta >= 0).all()
+    assert direction.norm() > 0
+    # To first order, the step along the MGDA direction increases (or keeps) every one of the three objectives.
+    for gradient in (g_r.double(), g_u.double(), g_psi):
+        assert (gradient @ direction).item() >= (direction @ direction).item() - 1e-9
+
+
+def test_reference_vectors_give_policies_in_the_right_order():
+    optimist = make_mosaic(reference_vector=(0.9, 0.1))
+    pessimist = make_mosaic(reference_vector=(0.1, 0.9))
+    for model in (optimist, pessimist):
+        model.learn(1000)
+    state = np.zeros((1, 1), dtype=np.float32)
+    a_optimist = optimist.predict(state, deterministic=True)[0].item()
+    a_pessimist = pessimist.predict(state, deterministic=True)[0].item()
+    # Reward a vs uncertainty 1.5 (a + 1): the optimist acts boldly, the pessimist stays where the model is sure.
+    assert a_optimist > a_pessimist + 0.5
+    j_optimist, j_pessimist = optimist.estimate_objectives(state), pessimist.estimate_objectives(state)
+    assert j_optimist[0] > j_pessimist[0] and j_optimist[1] < j_pessimist[1]
+    # The critics agree with the closed form J = ((a + 1) / 2, exp(-(a + 1))) of the deterministic action.
+    for a, j in ((a_optimist, j_optimist), (a_pessimist, j_pessimist)):
+        np.testing.assert_allclose(j, [(a + 1) / 2, np.exp(-(a + 1))], atol=0.05)
+
+
+def test_logger_keys():
+    model = make_mosaic()
+    model.learn(200)
+    for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "J_r", "J_u", "critic_loss", "critic_u_loss", "ent_coef"):
+        assert np.isfinite(model.logger.name_to_value[f"train/{key}"]), key
+
+
+def test_tracked_reward_bounds_follow_the_buffer():
+    model = make_mosaic(reward_bounds=None)
+    model.learn(300)
+    low, high = model._current_reward_bounds()
+    assert -1.0 <= low < -0.5 and 0.5 < high <= 1.0
+    assert model.tracked_reward_bounds == (low, high)
+
+
+def test_save_load_round_trip(tmp_path):
+    model = make_mosaic(reference_vector=(0.3, 0.7), reward_bounds=None, kappa=2.0)
+    model.learn(300)
+    observations = np.random.default_rng(0).uniform(-1, 1, (20, 1)).astype(np.float32)
+    expected = model.predict(observations, deterministic=True)[0]
+    model.save(tmp_path / "mosaic.zip")
+    loaded = MOSAIC.load(tmp_path / "mosaic.zip", device="cpu")
+    np.testing.assert_array_equal(loaded.predict(observations, deterministic=True)[0], expected)
+    np.testing.assert_array_equal(loaded.reference_vector, [0.3, 0.7])
+    assert loaded.kappa == 2.0 and loaded._current_reward_bounds() == model._current_reward_bounds()
+    for name in ("critic", "critic_u", "critic_u_target"):
+        for a, b in zip(getattr(model, name).parameters(), getattr(loaded, name).parameters()):
+            th.testing.assert_close(a, b)
+    saved_state = model.critic_u.optimizer.state_dict()["state"]
+    loaded_state = loaded.critic_u.optimizer.state_dict()["state"]
+    assert saved_state.keys() == loaded_state.keys()
+    th.testing.assert_close(saved_state[0]["exp_avg"], loaded_state[0]["exp_avg"])
+    np.testing.assert_allclose(loaded.estimate_objectives(observations), model.estimate_objectives(observations))
+
+
+def test_works_on_any_vecenv_with_the_info_key():
+    env = DummyVecEnv([OneStepTradeoffEnv, OneStepTradeoffEnv])
+    model = MOSAIC("MlpPolicy", env, gamma=0.0, learning_starts=32, batch_size=32, seed=0, device="cpu")
+    model.learn(100)
+    stored = model.replay_buffer.uncertainties[: model.replay_buffer.pos]
+    actions = model.replay_buffer.actions[: model.replay_buffer.pos, :, 0]
+    np.testing.assert_allclose(stored, 1.5 * (np.clip(actions, -1, 1) + 1.0), rtol=1e-5)
+
+
+def test_bad_arguments_and_missing_info_key():
+    with pytest.raises(ValueError, match="reference_vector"):
+        make_mosaic(reference_vector=(1.0, -0.5))
+    with pytest.raises(ValueError, match="similarity"):
+        make_mosaic(similarity="angle")
+    with pytest.raises(ValueError, match="reward_bounds"):
+        make_mosaic(reward_bounds=(1.0, -1.0))
+    model = MOSAIC("MlpPolicy", NoUncertaintyEnv(), learning_starts=10, device="cpu")
+    with pytest.raises(KeyError, match="'uncertainty'"):
+        model.learn(20)
