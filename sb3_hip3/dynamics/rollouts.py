@@ -1,0 +1,49 @@
+"""Policy evaluation inside the learned model: the (J_r, J_u) of a policy measured by model rollouts."""
+
+from typing import Any, Protocol
+
+import numpy as np
+
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
+
+
+class Predictor(Protocol):
+    def predict(self, observation: np.ndarray, deterministic: bool = ...) -> tuple[np.ndarray, Any]: ...
+
+
+def model_rollout_objectives(
+    policy: Predictor,
+    model_env: ModelEnvVecEnv,
+    kappa: float = 1.5,
+    gamma: float = 1.0,
+    deterministic: bool = True,
+) -> np.ndarray:
+    """
+    Mean returns of r_hat and of ``u_hat = exp(-u / kappa)`` over one episode of each of the env's sub-envs.
+
+    Each sub-env runs from a fresh start state until it terminates or reaches ``model_env.horizon``; after its
+    episode ends, the steps of its auto-reset continuation are not counted. The env is reset first.
+
+    :param policy: anything with SB3's ``predict(obs, deterministic)`` (an SB3 model or policy).
+    :param model_env: the model env to roll out in; its ``n_envs`` is the number of episodes and its ``horizon``
+        their length.
+    :param kappa: temperature of u_hat.
+    :param gamma: discount of the returns (1.0: undiscounted sums over the horizon).
+    :param deterministic: act with the policy's deterministic action.
+    :return: ``(J_r, J_u)`` of shape (2,), float64: the mean over episodes of the (discounted) sums.
+    """
+    obs = model_env.reset()
+    alive = np.ones(model_env.num_envs, dtype=bool)
+    returns = np.zeros((model_env.num_envs, 2))
+    discount = 1.0
+    for _ in range(model_env.horizon):
+        actions, _ = policy.predict(obs, deterministic=deterministic)
+        obs, rewards, dones, infos = model_env.step(actions)
+        utilities = np.exp(-np.array([info["uncertainty"] for info in infos]) / kappa)
+        returns[alive, 0] += discount * rewards[alive]
+        returns[alive, 1] += discount * utilities[alive]
+        alive &= ~dones
+        discount *= gamma
+        if not alive.any():
+            break
+    return returns.mean(axis=0)
