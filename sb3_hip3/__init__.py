@@ -3,6 +3,7 @@
 import os
 
 from sb3_hip3.common.scores import normalized_score
+from sb3_hip3.data import OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble, get_termination_fn
 from sb3_hip3.envs import novel_env_id, register_novel_envs
 from sb3_hip3.mosaic import MOSAIC
@@ -14,9 +15,12 @@ with open(version_file) as file_handler:
 
 __all__ = [
     "MOSAIC",
+    "OfflineDataset",
     "ModelEnvVecEnv",
     "ProbabilisticEnsemble",
     "get_termination_fn",
+    "load_dataset",
+    "make_dataset",
     "normalized_score",
     "novel_env_id",
     "register_novel_envs",

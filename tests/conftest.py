@@ -49,3 +49,39 @@ def fitted_ensemble() -> ProbabilisticEnsemble:
     ensemble = small_ensemble(seed=0)
     ensemble.fit(synthetic_transitions(2000, seed=0), max_epochs=60)
     return ensemble
+
+
+def hopper_random_transitions(n: int, seed: int) -> dict[str, np.ndarray]:
+    """``n`` transitions of Hopper-v4 under uniformly random actions (episodes reset on termination)."""
+    import gymnasium as gym
+
+    env = gym.make("Hopper-v4")
+    rng = np.random.default_rng(seed)
+    rows: dict[str, list] = {key: [] for key in ("observations", "actions", "rewards", "next_observations", "terminals")}
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n):
+        action = rng.uniform(-1, 1, size=3).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for key, value in zip(rows, (obs, action, reward, next_obs, terminated)):
+            rows[key].append(value)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    data = {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
+    data["terminals"] = data["terminals"].astype(bool)
+    return data
+
+
+@pytest.fixture(scope="session")
+def hopper_data() -> dict[str, np.ndarray]:
+    return hopper_random_transitions(3000, seed=0)
+
+
+@pytest.fixture(scope="session")
+def hopper_ensemble(hopper_data) -> ProbabilisticEnsemble:
+    import gymnasium as gym
+
+    env = gym.make("Hopper-v4")
+    ensemble = ProbabilisticEnsemble(
+        env.observation_space, env.action_space, n_models=5, n_elites=3, hidden_sizes=(64, 64), seed=0, device="cpu"
+    )
+    ensemble.fit(hopper_data, max_epochs=40)
+    return ensemble

@@ -199,3 +199,39 @@ def test_bad_arguments_and_missing_info_key():
     model = MOSAIC("MlpPolicy", NoUncertaintyEnv(), learning_starts=10, device="cpu")
     with pytest.raises(KeyError, match="'uncertainty'"):
         model.learn(20)
+
+
+@pytest.mark.slow
+def test_reference_vectors_trade_off_on_the_hopper_model(hopper_data, hopper_ensemble):
+    from sb3_hip3.dynamics import ModelEnvVecEnv
+    from sb3_hip3.dynamics.rollouts import model_rollout_objectives
+
+    reward_bounds = (float(hopper_data["rewards"].min()), float(hopper_data["rewards"].max()))
+    objectives = {}
+    for v in ((0.9, 0.1), (0.1, 0.9)):
+        train_env = ModelEnvVecEnv(
+            hopper_ensemble, hopper_data["observations"], env_id="Hopper-v4", horizon=5, n_envs=10, seed=0
+        )
+        model = MOSAIC(
+            "MlpPolicy",
+            train_env,
+            reference_vector=v,
+            kappa=0.3,
+            reward_bounds=reward_bounds,
+            gamma=0.9,
+            gradient_steps=2,
+            learning_starts=500,
+            batch_size=128,
+            policy_kwargs={"net_arch": [64, 64]},
+            seed=0,
+            device="cpu",
+        )
+        model.learn(15_000)
+        eval_env = ModelEnvVecEnv(
+            hopper_ensemble, hopper_data["observations"], env_id="Hopper-v4", horizon=5, n_envs=200, seed=1
+        )
+        objectives[v] = model_rollout_objectives(model, eval_env, kappa=0.3)
+    optimist, pessimist = objectives[(0.9, 0.1)], objectives[(0.1, 0.9)]
+    # Measured by model rollouts: the optimist collects more model reward, the pessimist stays where u is small.
+    assert optimist[0] > pessimist[0] + 0.5
+    assert pessimist[1] > optimist[1] + 0.05
