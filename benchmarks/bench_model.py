@@ -103,9 +103,8 @@ def main() -> None:
         "|---|---|---|---|---|---|",
     ]
     for threads, fit_rate, rate_50, rate_50k, real_rate in rows:
-        lines.append(
-            f"| {threads} | {fit_rate:,.0f} | {rate_50:,.0f} | {rate_50k:,.0f} | {real_rate:,.0f} | {rate_50k / real_rate:.1f}x |"
-        )
+        ratio = rate_50k / real_rate
+        lines.append(f"| {threads} | {fit_rate:,.0f} | {rate_50:,.0f} | {rate_50k:,.0f} | {real_rate:,.0f} | {ratio:.1f}x |")
     lines += [
         "",
         "A fit transition is one training-split transition seen by all 7 members in one epoch. One call of "

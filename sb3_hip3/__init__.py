@@ -15,8 +15,8 @@ with open(version_file) as file_handler:
 
 __all__ = [
     "MOSAIC",
-    "OfflineDataset",
     "ModelEnvVecEnv",
+    "OfflineDataset",
     "ProbabilisticEnsemble",
     "get_termination_fn",
     "load_dataset",

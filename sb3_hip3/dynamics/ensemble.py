@@ -195,7 +195,8 @@ class ProbabilisticEnsemble:
             raise ValueError(f"n_elites must be in [1, n_models={n_models}], got {n_elites}")
         n_layers = len(hidden_sizes) + 1
         if weight_decays is None:
-            weight_decays = MBPO_WEIGHT_DECAYS if n_layers == len(MBPO_WEIGHT_DECAYS) else np.linspace(2.5e-5, 1e-4, n_layers)
+            use_mbpo = n_layers == len(MBPO_WEIGHT_DECAYS)
+            weight_decays = MBPO_WEIGHT_DECAYS if use_mbpo else tuple(np.linspace(2.5e-5, 1e-4, n_layers).tolist())
         if len(weight_decays) != n_layers:
             raise ValueError(f"weight_decays needs one value per layer ({n_layers}), got {len(weight_decays)}")
 
@@ -249,7 +250,8 @@ class ProbabilisticEnsemble:
         self.normalizer_fitted = True
 
     def _weight_decay_loss(self) -> th.Tensor:
-        return sum(decay * 0.5 * layer.weight.pow(2).sum() for decay, layer in zip(self.weight_decays, self.network.layers))
+        penalties = [decay * 0.5 * layer.weight.pow(2).sum() for decay, layer in zip(self.weight_decays, self.network.layers)]
+        return th.stack(penalties).sum()
 
     @th.no_grad()
     def _holdout_errors(self, inputs: th.Tensor, targets: th.Tensor) -> np.ndarray:
@@ -355,7 +357,7 @@ class ProbabilisticEnsemble:
 
             errors = self._holdout_errors(holdout_x, holdout_y)
             improved = (best - errors) / np.maximum(best, 1e-12) > self.improvement_threshold
-            for member in np.flatnonzero(improved):
+            for member in np.flatnonzero(improved).tolist():
                 best[member] = errors[member]
                 best_states[member] = self._member_state(member)
             epochs_since_update = 0 if improved.any() else epochs_since_update + 1

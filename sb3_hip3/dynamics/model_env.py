@@ -80,8 +80,8 @@ class ModelEnvVecEnv(VecEnv):
             high=ensemble.observation_space.high.astype(np.float32),
             dtype=np.float32,
         )
-        action_space = ensemble.action_space
-        super().__init__(n_envs, observation_space, action_space)
+        super().__init__(n_envs, observation_space, ensemble.action_space)
+        self.action_space: spaces.Box
         self._start_states: np.ndarray | StartStateSampler
         self.set_start_states(start_states)
         self._rng = np.random.default_rng(seed)

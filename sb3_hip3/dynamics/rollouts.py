@@ -32,13 +32,14 @@ def model_rollout_objectives(
     :param deterministic: act with the policy's deterministic action.
     :return: ``(J_r, J_u)`` of shape (2,), float64: the mean over episodes of the (discounted) sums.
     """
-    obs = model_env.reset()
+    obs = np.asarray(model_env.reset())
     alive = np.ones(model_env.num_envs, dtype=bool)
     returns = np.zeros((model_env.num_envs, 2))
     discount = 1.0
     for _ in range(model_env.horizon):
         actions, _ = policy.predict(obs, deterministic=deterministic)
-        obs, rewards, dones, infos = model_env.step(actions)
+        next_obs, rewards, dones, infos = model_env.step(actions)
+        obs = np.asarray(next_obs)
         utilities = np.exp(-np.array([info["uncertainty"] for info in infos]) / kappa)
         returns[alive, 0] += discount * rewards[alive]
         returns[alive, 1] += discount * utilities[alive]

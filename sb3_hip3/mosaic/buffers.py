@@ -81,7 +81,9 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
         self.reward_max = max(self.reward_max, float(np.max(reward)))
         super().add(obs, next_obs, action, reward, done, infos)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MultiObjectiveReplayBufferSamples:
+    def _get_samples(  # type: ignore[override]
+        self, batch_inds: np.ndarray, env: VecNormalize | None = None
+    ) -> MultiObjectiveReplayBufferSamples:
         # SB3 draws the sub-env of each sample inside _get_samples; draw it here so that the uncertainty
         # comes from the same (row, sub-env) cell as the rest of the transition.
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))

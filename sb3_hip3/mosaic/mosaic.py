@@ -326,7 +326,7 @@ class MOSAIC(SAC):
         parameters = [p for p in self.actor.parameters() if p.requires_grad]
         self.actor.optimizer.zero_grad()
         for i, parameter in enumerate(parameters):
-            parameter.grad = -sum(float(w) * grads[i] for w, grads in zip(weights, gradients))
+            parameter.grad = -th.stack([float(w) * grads[i] for w, grads in zip(weights, gradients)]).sum(dim=0)
         self.actor.optimizer.step()
 
     # ------------------------------------------------------------------ Algorithm 2
@@ -342,7 +342,9 @@ class MOSAIC(SAC):
         logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
 
         for gradient_step in range(gradient_steps):
-            data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[assignment]
+            data: MultiObjectiveReplayBufferSamples = self.replay_buffer.sample(  # type: ignore[assignment]
+                batch_size, env=self._vec_normalize_env
+            )
             if self.use_sde:
                 self.actor.reset_noise()
             actions_pi, log_prob = self.actor.action_log_prob(data.observations)
@@ -383,7 +385,7 @@ class MOSAIC(SAC):
                 gram = (flat @ flat.T).double().cpu().numpy()
                 beta, weights = ascent_weights(gram, psi_gradient)
                 self._actor_step(gradients, weights)
-                actor_loss = -sum(float(w) * f for w, f in zip(weights, soft_objectives))
+                actor_loss = -(float(weights[0]) * soft_objectives[0] + float(weights[1]) * soft_objectives[1])
 
             for key, value in zip(("stage", "psi", "beta_r", "beta_u", "beta_psi"), (stage, psi, *beta)):
                 logs[key].append(float(value))
