@@ -313,7 +313,12 @@ class MOSAIC(SAC):
         return psi.item(), psi_gradient.cpu().numpy().astype(np.float64)
 
     def _actor_gradients(self, objectives: Sequence[th.Tensor]) -> list[list[th.Tensor]]:
-        """Actor-parameter gradients of each scalar objective, one backward pass each."""
+        """
+        Actor-parameter gradients of each scalar objective, one backward pass each.
+
+        ``autograd.grad`` on the actor's parameters only: unlike ``loss.backward()`` (what SAC does), no critic
+        weight gradient is computed, which would be thrown away.
+        """
         parameters = [p for p in self.actor.parameters() if p.requires_grad]
         gradients = []
         for i, objective in enumerate(objectives):
@@ -372,11 +377,9 @@ class MOSAIC(SAC):
                 # Correction stage (lines 12-16): plain SAC on the objective that lags behind v.
                 stage, weights = CORRECTION, correction_weights(objectives, self.reference_vector)
                 beta = np.append(weights, 0.0)
-                lagging = soft_objectives[int(np.argmax(weights))]
-                actor_loss = -lagging
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor.optimizer.step()
+                lagging = int(np.argmax(weights))
+                self._actor_step(self._actor_gradients([soft_objectives[lagging]]), np.ones(1))
+                actor_loss = -soft_objectives[lagging]
             else:
                 # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi), grad Psi by the chain rule.
                 stage = ASCENT
