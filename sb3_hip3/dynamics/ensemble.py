@@ -7,6 +7,7 @@ over a leading member dimension). Training is maximum likelihood on bootstrapped
 split for early stopping; the ``n_elites`` members with the lowest holdout error are the ones used for prediction.
 """
 
+import io
 import itertools
 import os
 import pickle
@@ -505,9 +506,10 @@ class ProbabilisticEnsemble:
             "verbose": self.verbose,
         }
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike | io.IOBase) -> None:
         """
-        Write the ensemble (configuration, spaces, weights, optimizer, normalizer, elites) to one file, atomically.
+        Write the ensemble (configuration, spaces, weights, optimizer, normalizer, elites) to one file, atomically
+        (or into an open binary file object).
 
         The file holds only tensors and plain Python values, so :meth:`load` reads it with ``weights_only=True``.
         """
@@ -527,6 +529,9 @@ class ProbabilisticEnsemble:
             "holdout_mse": th.as_tensor(self.holdout_mse),
             "generator": self.generator.get_state(),
         }
+        if isinstance(path, io.IOBase):
+            th.save(state, path)
+            return
         path = os.fspath(path)
         directory = os.path.dirname(os.path.abspath(path))
         os.makedirs(directory, exist_ok=True)
@@ -540,14 +545,15 @@ class ProbabilisticEnsemble:
             raise
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: th.device | str = "auto") -> "ProbabilisticEnsemble":
+    def load(cls, path: str | os.PathLike | io.IOBase, device: th.device | str = "auto") -> "ProbabilisticEnsemble":
         """
         Load an ensemble written by :meth:`save`; predictions are identical to the saved one's.
 
         :raises ValueError: if the file is not an ensemble saved by this class (corrupted or another format).
         """
         try:
-            state = th.load(os.fspath(path), map_location="cpu", weights_only=True)
+            source = path if isinstance(path, io.IOBase) else os.fspath(path)
+            state = th.load(source, map_location="cpu", weights_only=True)
             if not isinstance(state, dict) or state.get("format") != "sb3_hip3.ProbabilisticEnsemble/1":
                 raise ValueError("missing format tag")
         except (RuntimeError, EOFError, ValueError, OSError, pickle.UnpicklingError) as error:

@@ -3,7 +3,7 @@ The learned world model as an SB3 ``VecEnv``: SB3's off-policy loop on it *is* t
 """
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -20,6 +20,18 @@ StartStateSampler = Callable[[int, np.random.Generator], np.ndarray]
 RewardFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
+class ModelTransition(NamedTuple):
+    """The arrays of the last ``step`` for vectorized consumers (no info dicts): each (n_envs, ...)."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_observations: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    uncertainties: np.ndarray
+
+
 class ModelEnvVecEnv(VecEnv):
     """
     ``n_envs`` model rollouts stepping through a :class:`ProbabilisticEnsemble`, as a Stable-Baselines3 ``VecEnv``.
@@ -31,6 +43,8 @@ class ModelEnvVecEnv(VecEnv):
     ``info["TimeLimit.truncated"]`` telling a time limit from a real termination. Every info carries
     ``info["uncertainty"]``, the ensemble's ``u(s, a)`` (A.4), which MOSAIC turns into its second objective.
     The reward stays a scalar (the model's ``r_hat``, or ``reward_fn`` of it), so SB3's wrappers and loggers work.
+    ``last_transition`` holds the arrays of the last step (next observations before the auto-reset included), which
+    is how the Dyna engine reads 50,000 rollouts without going through 50,000 info dicts.
 
     A prediction that is not finite (a model that diverged) ends that sub-env as terminated with reward 0 and the
     previous observation as terminal observation, so no NaN ever reaches a replay buffer.
@@ -90,6 +104,7 @@ class ModelEnvVecEnv(VecEnv):
         self._obs = np.zeros((n_envs, self.obs_dim), dtype=np.float32)
         self._steps = np.zeros(n_envs, dtype=np.int64)
         self._actions: np.ndarray | None = None
+        self.last_transition: ModelTransition | None = None
 
     # ------------------------------------------------------------------ start states
 
@@ -161,6 +176,7 @@ class ModelEnvVecEnv(VecEnv):
         truncated = (self._steps >= self.horizon) & ~terminated
         dones = terminated | truncated
 
+        self.last_transition = ModelTransition(obs, actions, rewards, next_obs.copy(), terminated, truncated, uncertainty)
         infos: list[dict[str, Any]] = [{"uncertainty": u} for u in uncertainty.tolist()]
         self._obs = next_obs
         done_idx = np.flatnonzero(dones)

@@ -1,0 +1,263 @@
+"""
+The Dyna engine shared by MBPO, MOPO+MBPO and HiP3's online stage.
+
+Every ``model_train_freq`` real steps the ensemble is retrained on the real buffer D_E, then ``rollout_batch_size``
+model rollouts of ``rollout_length`` steps, started from states of D_E, fill the model buffer D_M. The learner samples
+its batches from D_E and D_M mixed (``real_ratio`` of each batch from D_E, MBPO's recipe). What differs between the
+methods is only which policy acts in the rollouts (``action_fn``), which reward they carry (``reward_fn`` of the
+model env) and whether the model is retrained at all.
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import get_device
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
+
+#: ``action_fn(observations (n, obs_dim)) -> actions (n, action_dim)``: who acts in the model rollouts.
+ActionFn = Callable[[np.ndarray], np.ndarray]
+
+
+class ModelReplayBuffer:
+    """
+    D_M: a ring buffer of model transitions, filled in large batches and sampled as SB3 ``ReplayBufferSamples``.
+
+    :param capacity: transitions kept; the oldest are overwritten (MBPO keeps ``model_retain_epochs`` epochs).
+    :param obs_dim: observation size.
+    :param action_dim: action size.
+    :param device: where sampled tensors go.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: th.device | str = "auto") -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be positive, got {capacity}")
+        self.capacity = capacity
+        self.device = get_device(device)
+        self.observations = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((capacity, action_dim), dtype=np.float32)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.next_observations = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.dones = np.zeros(capacity, dtype=np.float32)
+        self.pos = 0
+        self.full = False
+
+    def size(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add_batch(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        dones: np.ndarray,
+    ) -> None:
+        """Append n transitions (arrays with a leading dimension n); ``dones`` are true terminations only."""
+        n = len(observations)
+        if n > self.capacity:
+            keep = slice(n - self.capacity, n)
+            observations, actions, rewards = observations[keep], actions[keep], rewards[keep]
+            next_observations, dones, n = next_observations[keep], dones[keep], self.capacity
+        indices = (self.pos + np.arange(n)) % self.capacity
+        self.observations[indices] = observations
+        self.actions[indices] = actions
+        self.rewards[indices] = rewards
+        self.next_observations[indices] = next_observations
+        self.dones[indices] = dones
+        self.full = self.full or self.pos + n >= self.capacity
+        self.pos = int((self.pos + n) % self.capacity)
+
+    def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> ReplayBufferSamples:
+        indices = (rng or np.random.default_rng()).integers(self.size(), size=batch_size)
+        to_torch = lambda array: th.as_tensor(array, device=self.device)  # noqa: E731
+        return ReplayBufferSamples(
+            to_torch(self.observations[indices]),
+            to_torch(self.actions[indices]),
+            to_torch(self.next_observations[indices]),
+            to_torch(self.dones[indices, None]),
+            to_torch(self.rewards[indices, None]),
+        )
+
+
+class MixedReplayBuffer(ReplayBuffer):
+    """
+    SB3 ``ReplayBuffer`` holding the real transitions D_E, whose ``sample`` mixes in model transitions from D_M.
+
+    Pass it as ``replay_buffer_class`` to SAC (with ``replay_buffer_kwargs=dict(real_ratio=...)``); the Dyna callback
+    attaches D_M. Until D_M holds data, batches are all real.
+
+    :param real_ratio: fraction of each batch drawn from D_E (MBPO uses 0.05).
+    Other parameters are ``ReplayBuffer``'s.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        real_ratio: float = 0.05,
+    ) -> None:
+        if optimize_memory_usage:
+            raise ValueError("MixedReplayBuffer does not support optimize_memory_usage=True")
+        if not 0.0 <= real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.real_ratio = real_ratio
+        self.model_buffer: ModelReplayBuffer | None = None
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        if self.model_buffer is None or self.model_buffer.size() == 0:
+            return super().sample(batch_size, env=env)
+        n_real = round(batch_size * self.real_ratio)
+        model = self.model_buffer.sample(batch_size - n_real)
+        if n_real == 0:
+            return model
+        real = super().sample(n_real, env=env)
+        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(real[:5], model[:5])))
+
+    def transitions(self) -> dict[str, np.ndarray]:
+        """The stored real transitions as flat arrays (what the ensemble is retrained on)."""
+        end = self.buffer_size if self.full else self.pos
+        flat = lambda array: array[:end].reshape(end * self.n_envs, *array.shape[2:])  # noqa: E731
+        return {
+            "observations": flat(self.observations),
+            "actions": flat(self.actions),
+            "rewards": flat(self.rewards),
+            "next_observations": flat(self.next_observations),
+        }
+
+    def sample_states(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` stored observations drawn uniformly: the start states of the model rollouts."""
+        end = self.buffer_size if self.full else self.pos
+        return self.observations[rng.integers(end, size=n), rng.integers(self.n_envs, size=n)]
+
+
+class DynaCallback(BaseCallback):
+    """
+    The Dyna loop as an SB3 callback for an off-policy learner whose replay buffer is a :class:`MixedReplayBuffer`.
+
+    Every ``model_train_freq`` calls (real steps) it retrains the ensemble on D_E (unless ``train_model=False``) and
+    runs ``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states into D_M.
+
+    :param ensemble: the world model (fitted offline, or fitted here from the first real data).
+    :param env_id: gymnasium id (or family) whose termination function the model env uses.
+    :param model_train_freq: S_M, real steps between model updates and rollouts.
+    :param rollout_length: k, steps per model rollout.
+    :param rollout_batch_size: rollouts per update (the model env's n_envs).
+    :param model_retain_epochs: D_M keeps the rollouts of this many epochs of ``epoch_length`` real steps.
+    :param epoch_length: real steps per epoch (MBPO: 1000).
+    :param action_fn: who acts in the rollouts; ``None`` = the learner's own stochastic policy.
+    :param reward_fn: the model env's reward (``None``: r_hat; MOPO passes ``r_hat - lambda u``).
+    :param train_model: retrain the ensemble on D_E (HiP3 and MBPO do, a frozen-model variant does not).
+    :param fit_kwargs: keyword arguments of :meth:`ProbabilisticEnsemble.fit` for the retraining (e.g. ``max_epochs``).
+    :param min_real_transitions: no model update before D_E holds this many transitions.
+    :param seed: seed of the model rollouts.
+    """
+
+    def __init__(
+        self,
+        ensemble: ProbabilisticEnsemble,
+        env_id: str | None,
+        model_train_freq: int = 250,
+        rollout_length: int = 1,
+        rollout_batch_size: int = 50_000,
+        model_retain_epochs: int = 5,
+        epoch_length: int = 1000,
+        action_fn: ActionFn | None = None,
+        reward_fn: RewardFn | None = None,
+        train_model: bool = True,
+        fit_kwargs: dict[str, Any] | None = None,
+        min_real_transitions: int = 2,
+        seed: int | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.ensemble = ensemble
+        self.env_id = env_id
+        self.model_train_freq = model_train_freq
+        self.rollout_length = rollout_length
+        self.rollout_batch_size = rollout_batch_size
+        self.action_fn = action_fn
+        self.reward_fn = reward_fn
+        self.train_model = train_model
+        self.fit_kwargs = dict(fit_kwargs or {})
+        self.min_real_transitions = min_real_transitions
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        rollouts_per_epoch = max(1, epoch_length // model_train_freq)
+        self.model_buffer_capacity = rollout_batch_size * rollout_length * model_retain_epochs * rollouts_per_epoch
+        self.model_buffer: ModelReplayBuffer | None = None
+        self.model_env: ModelEnvVecEnv | None = None
+        self.n_model_updates = 0
+
+    def _init_callback(self) -> None:
+        buffer = self.model.replay_buffer
+        if not isinstance(buffer, MixedReplayBuffer):
+            raise TypeError(f"DynaCallback needs a learner whose replay buffer is a MixedReplayBuffer, got {type(buffer)}")
+        self.model_buffer = ModelReplayBuffer(
+            self.model_buffer_capacity, self.ensemble.obs_dim, self.ensemble.action_dim, device=self.model.device
+        )
+        buffer.model_buffer = self.model_buffer
+        self.model_env = ModelEnvVecEnv(
+            self.ensemble,
+            buffer.sample_states,
+            env_id=self.env_id,
+            horizon=self.rollout_length,
+            n_envs=self.rollout_batch_size,
+            reward_fn=self.reward_fn,
+            seed=self.seed,
+        )
+
+    def _policy_actions(self, observations: np.ndarray) -> np.ndarray:
+        actions, _ = self.model.predict(observations, deterministic=False)
+        return actions
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.model_train_freq != 0 or self.model.replay_buffer.size() < self.min_real_transitions:
+            return True
+        if self.train_model:
+            metrics = self.ensemble.fit(self.model.replay_buffer.transitions(), **self.fit_kwargs)
+            for key in ("holdout_mse", "epochs"):
+                self.logger.record(f"model/{key}", metrics[key])
+        self.rollout()
+        self.n_model_updates += 1
+        return True
+
+    def rollout(self) -> None:
+        """``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states, appended to D_M."""
+        assert self.model_env is not None and self.model_buffer is not None
+        action_fn = self.action_fn or self._policy_actions
+        observations = np.asarray(self.model_env.reset())
+        uncertainties = []
+        for _ in range(self.rollout_length):
+            # Finished rollouts come back already restarted from D_E, so every step is a full batch.
+            next_observations, _, _, _ = self.model_env.step(action_fn(observations))
+            step = self.model_env.last_transition
+            assert step is not None
+            self.model_buffer.add_batch(
+                step.observations, step.actions, step.rewards, step.next_observations, step.terminated.astype(np.float32)
+            )
+            uncertainties.append(step.uncertainties.mean())
+            observations = np.asarray(next_observations)
+        self.logger.record("model/rollout_uncertainty", float(np.mean(uncertainties)))
+        self.logger.record("model/model_buffer_size", self.model_buffer.size())

@@ -1,0 +1,611 @@
+"""HiP3: Hierarchical Pareto Policy Pool (Algorithm 1), offline pool building and online bandit fine-tuning."""
+
+import io
+import json
+import multiprocessing
+import os
+import pickle
+import tempfile
+import time
+import zipfile
+from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from tqdm.auto import tqdm
+
+from sb3_hip3.common.bandits import BaseBandit, make_bandit
+from sb3_hip3.common.families import env_family
+from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
+from sb3_hip3.common.scores import normalized_score
+from sb3_hip3.data import OfflineDataset, load_dataset
+from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
+from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_hip3.hip3.finetune import BanditCallback, HierarchicalSAC
+from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
+from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
+from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.mosaic import DEFAULT_CONSTRAINT_THRESHOLD
+
+#: Table 6(a) offline model-rollout length per env family.
+OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
+TOPK_METHODS = ("online", "pareto", "model")
+FORMAT = "sb3_hip3.HiP3/1"
+
+
+class HiP3:
+    """
+    Hierarchical Pareto Policy Pool (HiP3, Algorithm 1).
+
+    Offline (:meth:`learn_offline`, lines 3-13): fit the ensemble on the dataset, train one MOSAIC policy per reference
+    vector of Eq. 3 on the model env, run the neighbourhood search around each, and keep the top ``n_offline_policies``
+    snapshots by non-dominated sorting of their (J_r, J_u) measured by model rollouts. The reference vectors are
+    independent jobs that run in parallel processes (one torch thread each); every snapshot is on disk as soon as it
+    is taken and an interrupted run resumes where it stopped. The offline stage never touches the real env.
+
+    Online (:meth:`finetune`, lines 14-27): pick the top ``n_online_policies`` (by short real rollouts, counted in the
+    budget, or from the pool's own objectives), then at every real step a contextual bandit picks the acting policy,
+    which alone is updated by SAC on batches from D_E and D_M; every ``model_train_freq`` steps the ensemble is
+    retrained on D_E and k-step model rollouts, acted by the bandit's choice of policy per state, refill D_M. The
+    offline dataset is not used online.
+
+    Step units: a *block* is ``block_steps`` steps of the model VecEnv, each stepping ``offline_rollout_batch_size``
+    rollouts and doing one MOSAIC gradient step, so the offline stage does
+    ``n_reference_vectors * (n_global_blocks + 2 n_local_blocks) * block_steps`` gradient steps (Table 6: 5 x (180K + 2
+    x 10K) = 1M). Online, one step is one real env step followed by ``gradient_steps`` SAC updates.
+
+    :param env_id: gymnasium id of the task the data comes from (termination function, scores, spaces).
+    :param run_dir: folder for the offline artifacts (model, jobs, snapshots, pool) and logs; a temporary folder if
+        None. Reusing a folder resumes the run it holds.
+    :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
+        1 runs them in this process.
+    The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        n_reference_vectors: int = 5,
+        tau_a: float = 0.1,
+        tau_b: float = 0.9,
+        epsilon: float = 0.05,
+        n_global_blocks: int = 180,
+        n_local_blocks: int = 10,
+        block_steps: int = 1000,
+        n_offline_policies: int = 100,
+        n_online_policies: int = 5,
+        offline_rollout_length: int | None = None,
+        offline_rollout_batch_size: int = 50,
+        kappa: float = 1.5,
+        constraint_threshold: float = DEFAULT_CONSTRAINT_THRESHOLD,
+        n_model_eval_rollouts: int = 10,
+        model_eval_horizon: int = 100,
+        policy_kwargs: dict[str, Any] | None = None,
+        mosaic_kwargs: dict[str, Any] | None = None,
+        ensemble_kwargs: dict[str, Any] | None = None,
+        model_fit_kwargs: dict[str, Any] | None = None,
+        topk_method: str = "online",
+        topk_rollouts: int = 1,
+        topk_horizon: int = 100,
+        bandit: str = "linucb",
+        bandit_kwargs: dict[str, Any] | None = None,
+        model_train_freq: int = 500,
+        model_retain_epochs: int = 5,
+        online_rollout_length: int = 1,
+        online_rollout_batch_size: int = 50_000,
+        real_ratio: float = 0.05,
+        learning_rate: float = 3e-4,
+        batch_size: int = 256,
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        gradient_steps: int = 15,
+        ent_coef: float | None = None,
+        eval_freq: int = 1000,
+        n_eval_episodes: int = 10,
+        run_dir: str | None = None,
+        n_jobs: int | None = None,
+        log_formats: Sequence[str] = ("csv",),
+        seed: int | None = None,
+        device: str = "auto",
+        verbose: int = 1,
+    ) -> None:
+        if env_id not in gym.registry:
+            raise ValueError(f"Unknown env id {env_id!r}: register it with gymnasium (or `import sb3_hip3` for the novel ids)")
+        if topk_method not in TOPK_METHODS:
+            raise ValueError(f"topk_method must be one of {TOPK_METHODS}, got {topk_method!r}")
+        if n_online_policies > n_offline_policies:
+            raise ValueError(f"n_online_policies ({n_online_policies}) exceeds n_offline_policies ({n_offline_policies})")
+        self.config = {key: value for key, value in locals().items() if key not in ("self", "__class__")}
+        self.env_id = env_id
+        self.n_reference_vectors = n_reference_vectors
+        self.tau_a, self.tau_b, self.epsilon = tau_a, tau_b, epsilon
+        self.n_global_blocks, self.n_local_blocks, self.block_steps = n_global_blocks, n_local_blocks, block_steps
+        self.n_offline_policies, self.n_online_policies = n_offline_policies, n_online_policies
+        self.offline_rollout_length = offline_rollout_length or OFFLINE_ROLLOUT_LENGTHS.get(env_family(env_id), 1)
+        self.offline_rollout_batch_size = offline_rollout_batch_size
+        self.kappa, self.constraint_threshold = kappa, constraint_threshold
+        self.n_model_eval_rollouts, self.model_eval_horizon = n_model_eval_rollouts, model_eval_horizon
+        self.policy_kwargs = policy_kwargs or {"net_arch": [256, 256]}
+        self.mosaic_kwargs = dict(mosaic_kwargs or {})
+        self.ensemble_kwargs = dict(ensemble_kwargs or {})
+        self.model_fit_kwargs = dict(model_fit_kwargs or {})
+        self.topk_method, self.topk_rollouts, self.topk_horizon = topk_method, topk_rollouts, topk_horizon
+        self.bandit_name, self.bandit_kwargs = bandit, dict(bandit_kwargs or {})
+        self.model_train_freq, self.model_retain_epochs = model_train_freq, model_retain_epochs
+        self.online_rollout_length, self.online_rollout_batch_size = online_rollout_length, online_rollout_batch_size
+        self.real_ratio = real_ratio
+        self.learning_rate, self.batch_size, self.gamma, self.tau = learning_rate, batch_size, gamma, tau
+        self.gradient_steps, self.ent_coef = gradient_steps, ent_coef
+        self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
+        self.run_dir = run_dir or tempfile.mkdtemp(prefix="hip3-")
+        self.n_jobs = n_jobs or max(1, min(n_reference_vectors, os.cpu_count() or 1))
+        self.log_formats = tuple(log_formats)
+        self.seed = seed
+        self.device = device
+        self.verbose = verbose
+
+        reference_env = gym.make(env_id)
+        self.observation_space, self.action_space = reference_env.observation_space, reference_env.action_space
+        reference_env.close()
+        self.ensemble: ProbabilisticEnsemble | None = None
+        self.pool: ParetoPool | None = None
+        self.reward_bounds: tuple[float, float] | None = None
+        self.arm_models: list[Any] = []
+        self.bandit: BaseBandit | None = None
+        self.evaluations: list[dict[str, float]] = []
+        self.bandit_probabilities = np.zeros((0, 0))
+        self.topk_steps = 0
+
+    # ================================================================== offline: Algorithm 1, lines 3-13
+
+    def learn_offline(self, dataset: OfflineDataset | str | os.PathLike, progress_bar: bool = False) -> "HiP3":
+        """
+        Build the Pareto policy pool from an offline dataset (the real env is never stepped).
+
+        :param dataset: an :class:`OfflineDataset` or a path :func:`~sb3_hip3.data.load_dataset` reads.
+        :raises ValueError: if the dataset's spaces do not match ``env_id``'s.
+        """
+        dataset = self._check_dataset(dataset)
+        self.reward_bounds = (float(dataset.rewards.min()), float(dataset.rewards.max()))
+        self._fit_model(dataset)
+        vectors = reference_vectors(self.n_reference_vectors, self.tau_a, self.tau_b)
+        jobs = self._offline_jobs(vectors, dataset)
+        records = self._run_jobs(jobs, progress_bar)
+        self.pool = self._select_offline_policies(records)
+        self.pool.save(os.path.join(self.run_dir, "pool.zip"))
+        return self
+
+    def _check_dataset(self, dataset: OfflineDataset | str | os.PathLike) -> OfflineDataset:
+        if not isinstance(dataset, OfflineDataset):
+            dataset = load_dataset(dataset)
+        try:
+            dataset.check_spaces(self.observation_space, self.action_space)
+        except ValueError as error:
+            raise ValueError(f"The dataset does not fit {self.env_id}: {error}") from error
+        return dataset
+
+    def _fit_model(self, dataset: OfflineDataset) -> None:
+        """Line 3: train the ensemble by maximum likelihood (loaded instead when the run folder already has it)."""
+        path = os.path.join(self.run_dir, "model", "ensemble.pt")
+        if os.path.exists(path):
+            self.ensemble = ProbabilisticEnsemble.load(path, device=self.device)
+            return
+        kwargs = {"seed": self.seed, "device": self.device, "verbose": self.verbose, **self.ensemble_kwargs}
+        self.ensemble = ProbabilisticEnsemble(self.observation_space, self.action_space, **kwargs)  # type: ignore[arg-type]
+        self.ensemble.fit(dataset, progress_bar=self.verbose > 0, **self.model_fit_kwargs)
+        self.ensemble.save(path)
+
+    def _offline_jobs(self, vectors: np.ndarray, dataset: OfflineDataset) -> list[ReferenceVectorJob]:
+        """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
+        start_states_path = os.path.join(self.run_dir, "model", "start_states.npy")
+        if not os.path.exists(start_states_path):
+            fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(start_states_path), suffix=".npy")
+            with os.fdopen(fd, "wb") as file:
+                np.save(file, dataset.observations)
+            os.replace(tmp_path, start_states_path)
+        mosaic_kwargs = {
+            "kappa": self.kappa,
+            "constraint_threshold": self.constraint_threshold,
+            "reward_bounds": self.reward_bounds,
+            "learning_rate": self.learning_rate,
+            "batch_size": self.batch_size,
+            "gamma": self.gamma,
+            "tau": self.tau,
+            "policy_kwargs": self.policy_kwargs,
+            **self.mosaic_kwargs,
+        }
+        jobs = []
+        for i, vector in enumerate(vectors):
+            plus, minus = neighbour_vectors(vector, self.epsilon)
+            job = ReferenceVectorJob(
+                index=i,
+                reference_vector=(float(vector[0]), float(vector[1])),
+                plus=(float(plus[0]), float(plus[1])),
+                minus=(float(minus[0]), float(minus[1])),
+                job_dir=os.path.join(self.run_dir, "offline", f"ref{i}"),
+                ensemble_path=os.path.join(self.run_dir, "model", "ensemble.pt"),
+                start_states_path=start_states_path,
+                env_id=self.env_id,
+                n_global_blocks=self.n_global_blocks,
+                n_local_blocks=self.n_local_blocks,
+                block_steps=self.block_steps,
+                rollout_length=self.offline_rollout_length,
+                rollout_batch_size=self.offline_rollout_batch_size,
+                n_model_eval_rollouts=self.n_model_eval_rollouts,
+                model_eval_horizon=self.model_eval_horizon,
+                mosaic_kwargs=mosaic_kwargs,
+                log_formats=self.log_formats,
+                seed=None if self.seed is None else self.seed + 1000 * (i + 1),
+                device=self.device,
+            )
+            self._claim_job_dir(job)
+            jobs.append(job)
+        return jobs
+
+    @staticmethod
+    def _claim_job_dir(job: ReferenceVectorJob) -> None:
+        """Record the job next to its files; a folder that holds another configuration's job is an error, not a reuse."""
+        os.makedirs(job.job_dir, exist_ok=True)
+        path = os.path.join(job.job_dir, "job.json")
+        description = json.loads(json.dumps(job_to_dict(job)))
+        if os.path.exists(path):
+            with open(path) as file:
+                if json.load(file) != description:
+                    raise ValueError(
+                        f"{job.job_dir} holds a job with other settings; use another run_dir (nothing there was changed)"
+                    )
+            return
+        with open(path, "w") as file:
+            json.dump(description, file, indent=2)
+
+    def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
+        """Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, with a progress bar over blocks."""
+        total_blocks = sum(len(job.plan()) for job in jobs)
+        bar = tqdm(total=total_blocks, desc="offline blocks", unit="block", disable=not progress_bar)
+
+        def blocks_done() -> int:
+            return sum(read_progress(job.job_dir)["blocks_done"] for job in jobs)
+
+        bar.update(blocks_done())
+        if self.n_jobs == 1:
+            records = []
+            for job in jobs:
+                records += run_reference_vector_job(job)
+                bar.update(blocks_done() - bar.n)
+            bar.close()
+            return records
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=self.n_jobs, mp_context=context) as executor:
+            futures: dict[Future, int] = {executor.submit(run_reference_vector_job, job): job.index for job in jobs}
+            pending = set(futures)
+            while pending:
+                _, pending = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
+                bar.update(blocks_done() - bar.n)
+            results = {futures[future]: future.result() for future in futures}
+        bar.close()
+        return [record for index in sorted(results) for record in results[index]]
+
+    def _select_offline_policies(self, records: list[dict[str, Any]]) -> ParetoPool:
+        """Line 13: the pool of all snapshots, cut to its top ``n_offline_policies`` by non-dominated sorting."""
+        entries = []
+        for record in records:
+            with open(record["path"], "rb") as file:
+                model_bytes = file.read()
+            entries.append(
+                PoolEntry(
+                    name=record["name"],
+                    objectives=np.asarray(record["objectives"]),
+                    reference_vector=np.asarray(record["reference_vector"]),
+                    step=record["step"],
+                    model_bytes=model_bytes,
+                    info={"phase": record["phase"], "reference_index": record["index"]},
+                )
+            )
+        pool = ParetoPool(entries)
+        return pool.top_k(min(self.n_offline_policies, len(pool)))
+
+    # ================================================================== online: Algorithm 1, lines 14-27
+
+    def finetune(
+        self,
+        env: gym.Env | VecEnv | str,
+        total_timesteps: int,
+        eval_env: gym.Env | str | None = None,
+        callback: BaseCallback | None = None,
+        progress_bar: bool = False,
+    ) -> "HiP3":
+        """
+        Fine-tune the pool online for ``total_timesteps`` real steps, the top-K selection rollouts included.
+
+        :param env: the online task (an env, a single-env VecEnv or a gymnasium id such as ``"HopperNovel-v4"``).
+        :param total_timesteps: the online budget in real env steps.
+        :param eval_env: env for the evaluations every ``eval_freq`` steps (not counted in the budget); default: a
+            new instance of ``env``'s id, or of ``env_id``.
+        :param callback: extra SB3 callback(s) of the online learner.
+        """
+        if self.pool is None:
+            raise RuntimeError("finetune() needs a pool: call learn_offline() (or HiP3.load) first")
+        if self.n_online_policies > len(self.pool):
+            raise ValueError(f"n_online_policies={self.n_online_policies} exceeds the pool's {len(self.pool)} policies")
+        assert self.ensemble is not None
+        venv = self._online_vec_env(env)
+        spec = venv.envs[0].spec
+        online_id = env if isinstance(env, str) else (spec.id if spec is not None else self.env_id)
+        eval_env = Monitor(gym.make(eval_env or online_id) if isinstance(eval_env, str) or eval_env is None else eval_env)
+
+        self.arm_models, self.topk_steps = self._select_online_policies(venv)  # line 15
+        if self.topk_steps >= total_timesteps:
+            raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
+        obs_dim = int(np.prod(self.observation_space.shape))
+        bandit_kwargs = {"seed": self.seed, **self.bandit_kwargs}
+        self.bandit = make_bandit(self.bandit_name, len(self.arm_models), obs_dim, **bandit_kwargs)  # line 16
+        learner = self._make_learner(venv, total_timesteps)
+        bandit_callback = BanditCallback(self.bandit)
+        dyna_callback = DynaCallback(  # lines 18-21
+            self.ensemble,
+            self.env_id,
+            model_train_freq=self.model_train_freq,
+            rollout_length=self.online_rollout_length,
+            rollout_batch_size=self.online_rollout_batch_size,
+            model_retain_epochs=self.model_retain_epochs,
+            action_fn=lambda observations: self._hierarchical_actions(observations, deterministic=False),
+            fit_kwargs=self.model_fit_kwargs,
+            seed=self.seed,
+        )
+        evaluation = OnlineEvaluationCallback(self, eval_env, self.eval_freq, self.n_eval_episodes, self.topk_steps)
+        callbacks = [bandit_callback, dyna_callback, evaluation] + ([callback] if callback is not None else [])
+        learner.learn(total_timesteps - self.topk_steps, callback=CallbackList(callbacks), progress_bar=progress_bar)
+        self.bandit_probabilities = np.array(bandit_callback.probabilities)
+        return self
+
+    def _online_vec_env(self, env: gym.Env | VecEnv | str) -> DummyVecEnv:
+        if isinstance(env, str):
+            if env not in gym.registry:
+                raise ValueError(f"Unknown env id {env!r}")
+            env_id = env
+            env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])
+        elif isinstance(env, gym.Env):
+            single = env
+            env = DummyVecEnv([lambda: Monitor(single)])
+        if not isinstance(env, DummyVecEnv) or env.num_envs != 1:
+            raise ValueError("finetune() needs one online env (a gym.Env, an id or a DummyVecEnv of one env)")
+        env.seed(self.seed)
+        if env.observation_space.shape != self.observation_space.shape or env.action_space.shape != self.action_space.shape:
+            raise ValueError(
+                f"The online env's spaces {env.observation_space} / {env.action_space} do not match {self.env_id}'s "
+                f"{self.observation_space} / {self.action_space}"
+            )
+        return env
+
+    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[MOSAIC], int]:
+        """Line 15: top ``n_online_policies`` of the pool; returns the models and the real steps it used."""
+        assert self.pool is not None
+        k, steps = self.n_online_policies, 0
+        if self.topk_method == "pareto":
+            chosen = self.pool.top_k(k).entries
+        elif self.topk_method == "model":
+            order = np.argsort(-self.pool.objectives[:, 0], kind="stable")[:k]
+            chosen = [self.pool[int(i)] for i in order]
+        else:
+            scores = []
+            for entry in self.pool:
+                score, used = self._short_rollouts(entry.load_model(self.device), venv)
+                scores.append(score)
+                steps += used
+            chosen = [self.pool[int(i)] for i in np.argsort(-np.asarray(scores), kind="stable")[:k]]
+        # Fresh copies: fine-tuning must not change the pool's own snapshots.
+        return [MOSAIC.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen], steps
+
+    def _short_rollouts(self, model: MOSAIC, venv: DummyVecEnv) -> tuple[float, int]:
+        """Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and the steps used."""
+        returns, steps = [], 0
+        for _ in range(self.topk_rollouts):
+            obs, total = venv.reset(), 0.0
+            for _ in range(self.topk_horizon):
+                action, _ = model.predict(obs, deterministic=True)
+                obs, reward, done, _ = venv.step(action)
+                total += float(reward[0])
+                steps += 1
+                if done[0]:
+                    break
+            returns.append(total)
+        return float(np.mean(returns)), steps
+
+    def _make_learner(self, venv: DummyVecEnv, total_timesteps: int) -> HierarchicalSAC:
+        learner = HierarchicalSAC(
+            self.arm_models,
+            venv,
+            ent_coef_init=self.ent_coef,
+            learning_rate=self.learning_rate,
+            buffer_size=max(total_timesteps, 1),
+            learning_starts=0,
+            batch_size=self.batch_size,
+            tau=self.tau,
+            gamma=self.gamma,
+            train_freq=1,
+            gradient_steps=self.gradient_steps,
+            replay_buffer_class=MixedReplayBuffer,
+            replay_buffer_kwargs={"real_ratio": self.real_ratio},
+            seed=self.seed,
+            device=self.device,
+            verbose=self.verbose,
+        )
+        formats = ["stdout", *self.log_formats] if self.verbose else list(self.log_formats)
+        learner.set_logger(configure(os.path.join(self.run_dir, "online"), formats))
+        return learner
+
+    # ================================================================== acting
+
+    def _hierarchical_actions(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Each state's action from the policy the bandit rates highest there (argmax of its probabilities)."""
+        assert self.bandit is not None
+        observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
+        arms = np.atleast_2d(self.bandit.probabilities(observations)).argmax(axis=1)
+        actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
+        for arm in np.unique(arms).tolist():
+            rows = arms == arm
+            actions[rows] = self.arm_models[arm].predict(observations[rows], deterministic=deterministic)[0]
+        return actions
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, None]:
+        """
+        Act hierarchically: the bandit picks a policy per state, the policy picks the action (SB3's signature).
+
+        :param observation: (obs_dim,) or (n, obs_dim).
+        :return: actions (action_dim,) or (n, action_dim), and ``None`` (no recurrent state).
+        """
+        if self.bandit is None or not self.arm_models:
+            raise RuntimeError("predict() needs the online policies: call finetune() (or HiP3.load) first")
+        single = np.ndim(observation) == len(self.observation_space.shape)
+        actions = self._hierarchical_actions(observation, deterministic)
+        return (actions[0] if single else actions), None
+
+    # ================================================================== persistence
+
+    def save(self, path: str | os.PathLike) -> None:
+        """
+        Write everything needed to act and to go on: config, ensemble, pool, fine-tuned policies, bandit, curves.
+
+        One zip, written atomically; the policies inside are SB3 zips.
+        """
+        path = os.fspath(path)
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        fd, tmp_path = tempfile.mkstemp(dir=directory, prefix=".hip3-", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as file, zipfile.ZipFile(file, "w") as archive:
+                state = {
+                    "format": FORMAT,
+                    "config": self.config,
+                    "reward_bounds": self.reward_bounds,
+                    "n_arms": len(self.arm_models),
+                    "topk_steps": self.topk_steps,
+                    "bandit_class": None if self.bandit is None else self.bandit_name,
+                }
+                archive.writestr("hip3.json", json.dumps(state, indent=2, default=str))
+                if self.ensemble is not None:
+                    buffer = io.BytesIO()
+                    self.ensemble.save(buffer)
+                    archive.writestr("ensemble.pt", buffer.getvalue())
+                if self.pool is not None:
+                    with tempfile.TemporaryDirectory() as tmp_dir:
+                        pool_path = os.path.join(tmp_dir, "pool.zip")
+                        self.pool.save(pool_path)
+                        archive.write(pool_path, "pool.zip")
+                for i, model in enumerate(self.arm_models):
+                    buffer = io.BytesIO()
+                    model.save(buffer)
+                    archive.writestr(f"online/policy-{i}.zip", buffer.getvalue())
+                if self.bandit is not None:
+                    archive.writestr("online/bandit.pkl", pickle.dumps(self.bandit.state_dict()))
+                archive.writestr("online/evaluations.csv", pd.DataFrame(self.evaluations).to_csv(index=False))
+                buffer = io.BytesIO()
+                np.save(buffer, self.bandit_probabilities)
+                archive.writestr("online/bandit_probabilities.npy", buffer.getvalue())
+            os.replace(tmp_path, path)
+        except BaseException:
+            if os.path.exists(tmp_path):
+                os.unlink(tmp_path)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str = "auto", run_dir: str | None = None) -> "HiP3":
+        """
+        Load a HiP3 written by :meth:`save`; ``predict`` then acts exactly as the saved one did.
+
+        :raises ValueError: if the file is not a HiP3 zip or is corrupted.
+        """
+        path = os.fspath(path)
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"No HiP3 file at {path}")
+        try:
+            with zipfile.ZipFile(path) as archive:
+                state = json.loads(archive.read("hip3.json"))
+                if state.get("format") != FORMAT:
+                    raise ValueError(f"unknown format {state.get('format')!r}")
+                config = {**state["config"], "device": device, "run_dir": run_dir}
+                hip3 = cls(**config)
+                hip3.reward_bounds = None if state["reward_bounds"] is None else tuple(state["reward_bounds"])
+                hip3.topk_steps = state["topk_steps"]
+                names = set(archive.namelist())
+                if "ensemble.pt" in names:
+                    hip3.ensemble = ProbabilisticEnsemble.load(io.BytesIO(archive.read("ensemble.pt")), device=device)
+                if "pool.zip" in names:
+                    with tempfile.TemporaryDirectory() as tmp_dir:
+                        archive.extract("pool.zip", tmp_dir)
+                        hip3.pool = ParetoPool.load(os.path.join(tmp_dir, "pool.zip"))
+                hip3.arm_models = [
+                    MOSAIC.load(io.BytesIO(archive.read(f"online/policy-{i}.zip")), device=device)
+                    for i in range(state["n_arms"])
+                ]
+                if state["bandit_class"] is not None:
+                    obs_dim = int(np.prod(hip3.observation_space.shape))
+                    hip3.bandit = make_bandit(state["bandit_class"], state["n_arms"], obs_dim, **hip3.bandit_kwargs)
+                    hip3.bandit.load_state_dict(pickle.loads(archive.read("online/bandit.pkl")))
+                evaluations = pd.read_csv(io.BytesIO(archive.read("online/evaluations.csv"))) if state["n_arms"] else None
+                hip3.evaluations = [] if evaluations is None or evaluations.empty else evaluations.to_dict("records")
+                hip3.bandit_probabilities = np.load(io.BytesIO(archive.read("online/bandit_probabilities.npy")))
+        except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, pickle.UnpicklingError, ValueError) as error:
+            raise ValueError(f"{path} is not a readable HiP3 zip: {error}") from error
+        return hip3
+
+
+class OnlineEvaluationCallback(BaseCallback):
+    """
+    Evaluate the hierarchical policy every ``eval_freq`` online steps (and before the first) on ``eval_env``.
+
+    Appends ``{"online_steps", "return", "return_std", "normalized_score"}`` to ``hip3.evaluations`` and logs
+    ``eval/mean_reward`` and ``eval/normalized_score``. ``online_steps`` counts every real step, the top-K selection
+    rollouts (``step_offset``) included; the evaluation episodes themselves are not part of the budget.
+    """
+
+    def __init__(self, hip3: HiP3, eval_env: gym.Env, eval_freq: int, n_eval_episodes: int, step_offset: int = 0) -> None:
+        super().__init__()
+        self.hip3 = hip3
+        self.eval_env = eval_env
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.step_offset = step_offset
+
+    def _evaluate(self) -> None:
+        start = time.perf_counter()
+        returns, _ = evaluate_policy(
+            self.hip3, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
+        )
+        mean_return = float(np.mean(returns))
+        record = {
+            "online_steps": self.step_offset + self.num_timesteps,
+            "return": mean_return,
+            "return_std": float(np.std(returns)),
+            "normalized_score": float(normalized_score(self.hip3.env_id, mean_return)),
+        }
+        self.hip3.evaluations.append(record)
+        self.logger.record("eval/mean_reward", mean_return)
+        self.logger.record("eval/normalized_score", record["normalized_score"])
+        self.logger.record("eval/time_s", time.perf_counter() - start)
+
+    def _on_training_start(self) -> None:
+        self._evaluate()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.eval_freq == 0:
+            self._evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.hip3.evaluations[-1]["online_steps"] != self.step_offset + self.num_timesteps:
+            self._evaluate()

@@ -1,0 +1,162 @@
+"""
+One reference vector's share of HiP3's offline stage (Algorithm 1, lines 6-12), as an independent, resumable job.
+
+A job trains one MOSAIC policy on the model env: ``n_global_blocks`` blocks of ``block_steps`` steps toward v
+(line 7), then ``n_local_blocks`` blocks toward v+ and ``n_local_blocks`` toward v- (lines 8-11), the same policy
+continuing throughout (warm start). After every neighbourhood block the policy is snapshotted into
+``<job_dir>/snapshots/`` together with its (J_r, J_u) measured by model rollouts (line 12). After every block the
+job writes a checkpoint and ``progress.json``; a job started again resumes after its last finished block, and no
+finished snapshot is ever redone. The MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a
+resumed job refills it for ``learning_starts`` steps before training again.
+"""
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.logger import configure
+
+from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
+from sb3_hip3.dynamics.rollouts import model_rollout_objectives
+from sb3_hip3.mosaic import MOSAIC
+
+PROGRESS_FILE = "progress.json"
+CHECKPOINT_FILE = "checkpoint.zip"
+
+
+@dataclass
+class ReferenceVectorJob:
+    """
+    Everything a worker process needs to run one reference vector (it must pickle for a process pool).
+
+    :param index: i, the reference vector's index.
+    :param reference_vector: v_i; ``plus`` / ``minus`` are v_i+ and v_i- of the neighbourhood search.
+    :param job_dir: the job's folder (checkpoint, progress, snapshots, logs).
+    :param ensemble_path: a saved :class:`ProbabilisticEnsemble`.
+    :param start_states_path: ``.npy`` of model-rollout start states (the dataset's observations), (N, obs_dim).
+    :param env_id: gymnasium id of the task (termination function).
+    :param mosaic_kwargs: MOSAIC constructor arguments (reward bounds, kappa, psi, network sizes, ...).
+    """
+
+    index: int
+    reference_vector: tuple[float, float]
+    plus: tuple[float, float]
+    minus: tuple[float, float]
+    job_dir: str
+    ensemble_path: str
+    start_states_path: str
+    env_id: str
+    n_global_blocks: int
+    n_local_blocks: int
+    block_steps: int
+    rollout_length: int
+    rollout_batch_size: int
+    n_model_eval_rollouts: int
+    model_eval_horizon: int
+    mosaic_kwargs: dict[str, Any] = field(default_factory=dict)
+    log_formats: tuple[str, ...] = ("csv",)
+    seed: int | None = None
+    device: str = "auto"
+    n_threads: int = 1
+
+    def plan(self) -> list[tuple[str, int, tuple[float, float]]]:
+        """The job's blocks in order: (phase, index within the phase, reference vector)."""
+        blocks = [("global", j, self.reference_vector) for j in range(self.n_global_blocks)]
+        blocks += [("plus", j, self.plus) for j in range(self.n_local_blocks)]
+        blocks += [("minus", j, self.minus) for j in range(self.n_local_blocks)]
+        return blocks
+
+
+def read_progress(job_dir: str) -> dict[str, Any]:
+    """The job's progress: ``{"blocks_done": int, "snapshots": [records]}`` (nothing done if absent)."""
+    path = os.path.join(job_dir, PROGRESS_FILE)
+    if not os.path.exists(path):
+        return {"blocks_done": 0, "snapshots": []}
+    with open(path) as file:
+        return json.load(file)
+
+
+def _write_json_atomically(path: str, content: Any) -> None:
+    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+    with os.fdopen(fd, "w") as file:
+        json.dump(content, file, indent=2)
+    os.replace(tmp_path, path)
+
+
+def _save_model_atomically(model: MOSAIC, path: str) -> None:
+    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".zip")
+    os.close(fd)
+    model.save(tmp_path)
+    os.replace(tmp_path, path)
+
+
+def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
+    """
+    Run (or resume) one job to its end.
+
+    :return: the snapshot records, in order: name, path of the SB3 zip, objectives (J_r, J_u), reference vector,
+        step (MOSAIC gradient steps) and phase.
+    """
+    th.set_num_threads(job.n_threads)
+    os.makedirs(os.path.join(job.job_dir, "snapshots"), exist_ok=True)
+    ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
+    start_states = np.load(job.start_states_path)
+    seed = job.seed
+    env = ModelEnvVecEnv(
+        ensemble, start_states, env_id=job.env_id, horizon=job.rollout_length, n_envs=job.rollout_batch_size, seed=seed
+    )
+    eval_env = ModelEnvVecEnv(
+        ensemble,
+        start_states,
+        env_id=job.env_id,
+        horizon=job.model_eval_horizon,
+        n_envs=job.n_model_eval_rollouts,
+        seed=None if seed is None else seed + 1,
+    )
+    progress = read_progress(job.job_dir)
+    checkpoint = os.path.join(job.job_dir, CHECKPOINT_FILE)
+    if progress["blocks_done"] > 0:
+        model = MOSAIC.load(checkpoint, env=env, device=job.device)
+        # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
+        model.learning_starts = model.num_timesteps + job.mosaic_kwargs.get("learning_starts", 100)
+    else:
+        model = MOSAIC(
+            "MlpPolicy", env, reference_vector=job.reference_vector, seed=seed, device=job.device, **job.mosaic_kwargs
+        )
+    model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
+
+    plan = job.plan()
+    for block in range(progress["blocks_done"], len(plan)):
+        phase, j, vector = plan[block]
+        model.reference_vector = np.asarray(vector, dtype=np.float64)
+        model.learn(job.block_steps * job.rollout_batch_size, reset_num_timesteps=False)
+        if phase != "global":
+            name = f"ref{job.index}-{phase}-{j}"
+            path = os.path.join(job.job_dir, "snapshots", f"{name}.zip")
+            _save_model_atomically(model, path)
+            objectives = model_rollout_objectives(model, eval_env, kappa=model.kappa)
+            progress["snapshots"].append(
+                {
+                    "name": name,
+                    "path": path,
+                    "objectives": objectives.tolist(),
+                    "reference_vector": [float(x) for x in vector],
+                    "step": int(model._n_updates),
+                    "phase": phase,
+                    "index": job.index,
+                }
+            )
+        _save_model_atomically(model, checkpoint)
+        progress["blocks_done"] = block + 1
+        _write_json_atomically(os.path.join(job.job_dir, PROGRESS_FILE), progress)
+    return progress["snapshots"]
+
+
+def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
+    """A JSON-able description of the job (written next to it, so a resumed run can check it is the same job)."""
+    return asdict(job)
