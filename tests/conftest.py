@@ -85,3 +85,50 @@ def hopper_ensemble(hopper_data) -> ProbabilisticEnsemble:
     )
     ensemble.fit(hopper_data, max_epochs=40)
     return ensemble
+
+
+def as_offline_dataset(data: dict[str, np.ndarray], env_id: str = "Hopper-v4"):
+    """An OfflineDataset of transitions made by :func:`hopper_random_transitions` (the last row ends an episode)."""
+    from sb3_hip3.data import OfflineDataset
+
+    timeouts = np.zeros(len(data["rewards"]), dtype=bool)
+    timeouts[-1] = not data["terminals"][-1]
+    return OfflineDataset(
+        data["observations"],
+        data["actions"],
+        data["rewards"],
+        data["next_observations"],
+        data["terminals"],
+        timeouts,
+        metadata={"env_id": env_id},
+    )
+
+
+#: A HiP3 small enough to build its pool in seconds: 2 reference vectors, 2 + 2x1 blocks of 20 model steps each.
+TINY_HIP3 = {
+    "n_reference_vectors": 2,
+    "n_global_blocks": 2,
+    "n_local_blocks": 1,
+    "block_steps": 20,
+    "n_offline_policies": 4,
+    "n_online_policies": 2,
+    "offline_rollout_batch_size": 10,
+    "n_model_eval_rollouts": 5,
+    "model_eval_horizon": 10,
+    "policy_kwargs": {"net_arch": [32, 32]},
+    "mosaic_kwargs": {"learning_starts": 50},
+    "ensemble_kwargs": {"n_models": 3, "n_elites": 2, "hidden_sizes": (32, 32)},
+    "model_fit_kwargs": {"max_epochs": 5},
+    "topk_rollouts": 1,
+    "topk_horizon": 20,
+    "model_train_freq": 50,
+    "online_rollout_batch_size": 200,
+    "gradient_steps": 1,
+    "batch_size": 64,
+    "eval_freq": 100,
+    "n_eval_episodes": 2,
+    "n_jobs": 1,
+    "seed": 0,
+    "verbose": 0,
+    "device": "cpu",
+}

@@ -1,0 +1,191 @@
+import os
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
+
+from sb3_hip3.common.pareto import non_dominated_mask
+from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hip3.offline import read_progress
+from sb3_hip3.mosaic import MOSAIC
+
+
+@pytest.fixture(scope="module")
+def hopper_dataset():
+    return as_offline_dataset(hopper_random_transitions(2000, seed=0))
+
+
+@pytest.fixture(scope="module")
+def offline_hip3(tmp_path_factory, hopper_dataset):
+    run_dir = str(tmp_path_factory.mktemp("hip3"))
+    return HiP3("Hopper-v4", run_dir=run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
+
+
+class CountingWrapper(gym.Wrapper):
+    """Counts every real step taken in the wrapped env."""
+
+    steps = 0
+
+    def step(self, action):
+        CountingWrapper.steps += 1
+        return super().step(action)
+
+
+def test_offline_stage_fills_a_pool_of_snapshots(offline_hip3):
+    pool = offline_hip3.pool
+    # 2 reference vectors x (1 block toward v+ and 1 toward v-) = 4 snapshots, all kept (n_offline_policies = 4).
+    assert len(pool) == 4
+    assert pool.objectives.shape == (4, 2) and np.isfinite(pool.objectives).all()
+    assert {entry.info["phase"] for entry in pool} == {"plus", "minus"}
+    assert {entry.info["reference_index"] for entry in pool} == {0, 1}
+    # Each snapshot remembers the neighbour vector it was trained toward: v+ rotates v by +epsilon on the simplex.
+    plus = next(entry for entry in pool if entry.name == "ref0-plus-0")
+    np.testing.assert_allclose(plus.reference_vector, [0.95, 0.05], atol=1e-6)
+    assert os.path.exists(os.path.join(offline_hip3.run_dir, "pool.zip"))
+
+
+def test_top_k_of_the_pool_is_the_first_front_first(offline_hip3):
+    pool = offline_hip3.pool
+    front = set(np.flatnonzero(non_dominated_mask(pool.objectives)).tolist())
+    best = pool.top_k(len(front))
+    assert {pool.names.index(name) for name in best.names} == front
+    with pytest.raises(ValueError, match="top 5 policies from a pool of 4"):
+        pool.top_k(5)
+
+
+def test_pool_zip_round_trip_gives_the_same_actions(offline_hip3, tmp_path, hopper_dataset):
+    path = tmp_path / "pool.zip"
+    offline_hip3.pool.save(path)
+    loaded = ParetoPool.load(path)
+    assert loaded.names == offline_hip3.pool.names
+    np.testing.assert_array_equal(loaded.objectives, offline_hip3.pool.objectives)
+    observations = hopper_dataset.observations[:16]
+    for original, copy in zip(offline_hip3.pool, loaded):
+        expected = original.load_model("cpu").predict(observations, deterministic=True)[0]
+        np.testing.assert_array_equal(copy.load_model("cpu").predict(observations, deterministic=True)[0], expected)
+        assert isinstance(copy.load_model("cpu"), MOSAIC)
+
+
+def test_corrupted_pool_zip_is_a_clear_error(offline_hip3, tmp_path):
+    path = tmp_path / "pool.zip"
+    offline_hip3.pool.save(path)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = b"\0" * 64
+    broken = tmp_path / "broken.zip"
+    broken.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="not a readable ParetoPool zip"):
+        ParetoPool.load(broken)
+    (tmp_path / "garbage.zip").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a readable ParetoPool zip"):
+        ParetoPool.load(tmp_path / "garbage.zip")
+    with pytest.raises(FileNotFoundError):
+        ParetoPool.load(tmp_path / "missing.zip")
+
+
+def test_interrupted_offline_run_resumes_without_redoing_snapshots(tmp_path, hopper_dataset, monkeypatch):
+    run_dir = str(tmp_path / "run")
+    learn = MOSAIC.learn
+    calls = {"n": 0}
+
+    def learn_then_crash(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt("simulated interruption")
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(MOSAIC, "learn", learn_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        HiP3("Hopper-v4", run_dir=run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
+    # Job 0 was interrupted in its 4th block: 2 global blocks and its v+ block (with its snapshot) are done.
+    progress = read_progress(os.path.join(run_dir, "offline", "ref0"))
+    assert progress["blocks_done"] == 3
+    snapshot = os.path.join(run_dir, "offline", "ref0", "snapshots", "ref0-plus-0.zip")
+    stamp = os.stat(snapshot).st_mtime_ns
+
+    monkeypatch.setattr(MOSAIC, "learn", learn)
+    calls_after = {"n": 0}
+
+    def counting_learn(self, *args, **kwargs):
+        calls_after["n"] += 1
+        return learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(MOSAIC, "learn", counting_learn)
+    hip3 = HiP3("Hopper-v4", run_dir=run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
+    # 1 block left of job 0, all 4 of job 1: the finished snapshot was not redone.
+    assert calls_after["n"] == 5
+    assert os.stat(snapshot).st_mtime_ns == stamp
+    assert len(hip3.pool) == 4
+
+
+def test_reusing_a_run_dir_with_other_settings_is_refused(tmp_path, hopper_dataset):
+    run_dir = str(tmp_path / "run")
+    HiP3("Hopper-v4", run_dir=run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
+    before = sorted(os.listdir(os.path.join(run_dir, "offline", "ref0", "snapshots")))
+    with pytest.raises(ValueError, match="other settings"):
+        HiP3("Hopper-v4", run_dir=run_dir, **{**TINY_HIP3, "block_steps": 30}).learn_offline(hopper_dataset)
+    assert sorted(os.listdir(os.path.join(run_dir, "offline", "ref0", "snapshots"))) == before
+
+
+def test_finetune_budget_counts_the_top_k_rollouts(offline_hip3, tmp_path):
+    CountingWrapper.steps = 0
+    env = CountingWrapper(gym.make("HopperNovel-v4"))
+    offline_hip3.finetune(env, total_timesteps=250)
+    assert offline_hip3.topk_steps > 0
+    # Every real step of the online env is in the budget: the top-K rollouts plus the fine-tuning steps.
+    assert CountingWrapper.steps == 250
+    steps = [record["online_steps"] for record in offline_hip3.evaluations]
+    assert steps[0] == offline_hip3.topk_steps and steps[-1] == 250
+    probabilities = offline_hip3.bandit_probabilities
+    assert probabilities.shape == (250 - offline_hip3.topk_steps, 2)
+    np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, rtol=1e-6)
+    # The pool's snapshots are untouched by fine-tuning: the online arms are copies.
+    assert len(offline_hip3.arm_models) == 2
+
+
+def test_save_load_acts_identically(offline_hip3, tmp_path, hopper_dataset):
+    if not offline_hip3.arm_models:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150)
+    path = tmp_path / "hip3.zip"
+    offline_hip3.save(path)
+    loaded = HiP3.load(path, device="cpu")
+    observations = hopper_dataset.observations[:32]
+    np.testing.assert_array_equal(loaded.predict(observations)[0], offline_hip3.predict(observations)[0])
+    single, _ = loaded.predict(observations[0])
+    assert single.shape == (3,)
+    assert loaded.pool.names == offline_hip3.pool.names
+    assert len(loaded.evaluations) == len(offline_hip3.evaluations)
+    with zipfile.ZipFile(path) as archive:
+        assert {"hip3.json", "ensemble.pt", "pool.zip", "online/policy-0.zip", "online/bandit.pkl"} <= set(archive.namelist())
+    (tmp_path / "bad.zip").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="not a readable HiP3 zip"):
+        HiP3.load(tmp_path / "bad.zip")
+
+
+def test_bad_inputs(tmp_path, offline_hip3):
+    with pytest.raises(ValueError, match="Unknown env id"):
+        HiP3("NoSuchEnv-v0", **TINY_HIP3)
+    cheetah = as_offline_dataset(
+        {
+            "observations": np.zeros((10, 17), np.float32),
+            "actions": np.zeros((10, 6), np.float32),
+            "rewards": np.zeros(10, np.float32),
+            "next_observations": np.zeros((10, 17), np.float32),
+            "terminals": np.zeros(10, bool),
+        },
+        env_id="HalfCheetah-v4",
+    )
+    with pytest.raises(ValueError, match="does not fit Hopper-v4"):
+        HiP3("Hopper-v4", run_dir=str(tmp_path / "x"), **TINY_HIP3).learn_offline(cheetah)
+    with pytest.raises(ValueError, match="exceeds"):
+        HiP3("Hopper-v4", **{**TINY_HIP3, "n_online_policies": 5})
+    too_many = HiP3("Hopper-v4", **{**TINY_HIP3, "n_online_policies": 4, "n_offline_policies": 4})
+    too_many.pool = offline_hip3.pool.top_k(3)
+    too_many.ensemble = offline_hip3.ensemble
+    with pytest.raises(ValueError, match="exceeds the pool"):
+        too_many.finetune("Hopper-v4", total_timesteps=100)
+    with pytest.raises(ValueError, match="Unknown env id"):
+        offline_hip3.finetune("NoSuchEnv-v0", total_timesteps=100)
+    with pytest.raises(ValueError, match="do not match"):
+        offline_hip3.finetune("HalfCheetah-v4", total_timesteps=100)
