@@ -67,6 +67,8 @@ class HiP3:
         None. Reusing a folder resumes the run it holds.
     :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
         1 runs them in this process.
+    :param ent_coef: the online SAC temperature, always tuned: ``"auto"`` starts each policy at its offline MOSAIC
+        alpha (in reward units), ``"auto_<x>"`` at x.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -107,7 +109,7 @@ class HiP3:
         gamma: float = 0.99,
         tau: float = 0.005,
         gradient_steps: int = 15,
-        ent_coef: float | None = None,
+        ent_coef: str = "auto",
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -121,6 +123,8 @@ class HiP3:
             raise ValueError(f"Unknown env id {env_id!r}: register it with gymnasium (or `import sb3_hip3` for the novel ids)")
         if topk_method not in TOPK_METHODS:
             raise ValueError(f"topk_method must be one of {TOPK_METHODS}, got {topk_method!r}")
+        if not (ent_coef == "auto" or ent_coef.startswith("auto_")):
+            raise ValueError(f"ent_coef must be 'auto' or 'auto_<initial value>' (alpha is tuned online), got {ent_coef!r}")
         if n_online_policies > n_offline_policies:
             raise ValueError(f"n_online_policies ({n_online_policies}) exceeds n_offline_policies ({n_offline_policies})")
         self.config = {key: value for key, value in locals().items() if key not in ("self", "__class__")}
@@ -423,7 +427,7 @@ class HiP3:
         learner = HierarchicalSAC(
             self.arm_models,
             venv,
-            ent_coef_init=self.ent_coef,
+            ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             learning_starts=0,
