@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     final = records[-1]
     print(
         f"Final normalized score {final['normalized_score']:.1f} (return {final['return']:.1f}) after "
-        f"{final['online_steps']} online steps. Results and pictures in {folder}"
+        f"{final['online_steps']} steps. Results and pictures in {folder}"
     )
     return 0
 
