@@ -188,9 +188,10 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     eval_freq = hyperparams.pop("eval_freq", 10_000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
     env = gym.make(args.env)
+    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
     ensemble = ProbabilisticEnsemble(
         env.observation_space, env.action_space, seed=args.seed, device=args.device, **ensemble_kwargs
-    )  # type: ignore[arg-type]
+    )
     ensemble.fit(dataset, progress_bar=args.verbose > 0)
     ensemble.save(os.path.join(folder, "ensemble.pt"))
     model_env = ModelEnvVecEnv(

@@ -210,8 +210,15 @@ class DynaCallback(BaseCallback):
         self.model_env: ModelEnvVecEnv | None = None
         self.n_model_updates = 0
 
+    @property
+    def real_buffer(self) -> MixedReplayBuffer:
+        """D_E: the learner's replay buffer."""
+        buffer = getattr(self.model, "replay_buffer", None)
+        assert isinstance(buffer, MixedReplayBuffer)
+        return buffer
+
     def _init_callback(self) -> None:
-        buffer = self.model.replay_buffer
+        buffer = getattr(self.model, "replay_buffer", None)
         if not isinstance(buffer, MixedReplayBuffer):
             raise TypeError(f"DynaCallback needs a learner whose replay buffer is a MixedReplayBuffer, got {type(buffer)}")
         self.model_buffer = ModelReplayBuffer(
@@ -233,10 +240,10 @@ class DynaCallback(BaseCallback):
         return actions
 
     def _on_step(self) -> bool:
-        if self.num_timesteps % self.model_train_freq != 0 or self.model.replay_buffer.size() < self.min_real_transitions:
+        if self.num_timesteps % self.model_train_freq != 0 or self.real_buffer.size() < self.min_real_transitions:
             return True
         if self.train_model:
-            metrics = self.ensemble.fit(self.model.replay_buffer.transitions(), **self.fit_kwargs)
+            metrics = self.ensemble.fit(self.real_buffer.transitions(), **self.fit_kwargs)
             for key in ("holdout_mse", "epochs"):
                 self.logger.record(f"model/{key}", metrics[key])
         self.rollout()

@@ -7,13 +7,12 @@ over a leading member dimension). Training is maximum likelihood on bootstrapped
 split for early stopping; the ``n_elites`` members with the lowest holdout error are the ones used for prediction.
 """
 
-import io
 import itertools
 import os
 import pickle
 import tempfile
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch as th
@@ -506,7 +505,7 @@ class ProbabilisticEnsemble:
             "verbose": self.verbose,
         }
 
-    def save(self, path: str | os.PathLike | io.IOBase) -> None:
+    def save(self, path: str | os.PathLike | BinaryIO) -> None:
         """
         Write the ensemble (configuration, spaces, weights, optimizer, normalizer, elites) to one file, atomically
         (or into an open binary file object).
@@ -529,7 +528,7 @@ class ProbabilisticEnsemble:
             "holdout_mse": th.as_tensor(self.holdout_mse),
             "generator": self.generator.get_state(),
         }
-        if isinstance(path, io.IOBase):
+        if not isinstance(path, (str, os.PathLike)):
             th.save(state, path)
             return
         path = os.fspath(path)
@@ -545,14 +544,14 @@ class ProbabilisticEnsemble:
             raise
 
     @classmethod
-    def load(cls, path: str | os.PathLike | io.IOBase, device: th.device | str = "auto") -> "ProbabilisticEnsemble":
+    def load(cls, path: str | os.PathLike | BinaryIO, device: th.device | str = "auto") -> "ProbabilisticEnsemble":
         """
         Load an ensemble written by :meth:`save`; predictions are identical to the saved one's.
 
         :raises ValueError: if the file is not an ensemble saved by this class (corrupted or another format).
         """
         try:
-            source = path if isinstance(path, io.IOBase) else os.fspath(path)
+            source = os.fspath(path) if isinstance(path, (str, os.PathLike)) else path
             state = th.load(source, map_location="cpu", weights_only=True)
             if not isinstance(state, dict) or state.get("format") != "sb3_hip3.ProbabilisticEnsemble/1":
                 raise ValueError("missing format tag")

@@ -1,18 +1,13 @@
 """Policy evaluation inside the learned model: the (J_r, J_u) of a policy measured by model rollouts."""
 
-from typing import Any, Protocol
-
 import numpy as np
+from stable_baselines3.common.type_aliases import PolicyPredictor
 
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
 
 
-class Predictor(Protocol):
-    def predict(self, observation: np.ndarray, deterministic: bool = ...) -> tuple[np.ndarray, Any]: ...
-
-
 def model_rollout_objectives(
-    policy: Predictor,
+    policy: PolicyPredictor,
     model_env: ModelEnvVecEnv,
     kappa: float = 1.5,
     gamma: float = 1.0,

@@ -16,7 +16,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.type_aliases import GymEnv, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import get_parameters_by_name
 
 from sb3_hip3.common.bandits import BaseBandit
@@ -28,7 +28,7 @@ class Arm:
 
     policy: BasePolicy
     log_ent_coef: th.Tensor
-    ent_coef_optimizer: th.optim.Optimizer
+    ent_coef_optimizer: th.optim.Adam
 
 
 class HierarchicalSAC(SAC):
@@ -85,20 +85,6 @@ class HierarchicalSAC(SAC):
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
 
-    def arm_actions(self, observations: np.ndarray, arms: np.ndarray, deterministic: bool) -> np.ndarray:
-        """
-        Actions of each row's own arm.
-
-        :param observations: (n, obs_dim).
-        :param arms: (n,) arm index per row.
-        :return: (n, action_dim) actions in the env's bounds.
-        """
-        actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
-        for arm in np.unique(arms).tolist():
-            rows = arms == arm
-            actions[rows] = self.arms[arm].policy.predict(observations[rows], deterministic=deterministic)[0]
-        return actions
-
 
 class BanditCallback(BaseCallback):
     """
@@ -122,7 +108,8 @@ class BanditCallback(BaseCallback):
     def _init_callback(self) -> None:
         if not isinstance(self.model, HierarchicalSAC):
             raise TypeError("BanditCallback drives a HierarchicalSAC")
-        if self.model.train_freq.frequency != 1 or self.model.train_freq.unit.value != "step":
+        train_freq = self.model.train_freq
+        if not isinstance(train_freq, TrainFreq) or train_freq.frequency != 1 or train_freq.unit != TrainFrequencyUnit.STEP:
             raise ValueError("BanditCallback needs train_freq=1 step: the bandit chooses a policy at every real step")
 
     def _on_rollout_start(self) -> None:

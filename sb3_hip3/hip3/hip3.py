@@ -15,6 +15,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pandas as pd
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
@@ -157,8 +159,12 @@ class HiP3:
         self.verbose = verbose
 
         reference_env = gym.make(env_id)
-        self.observation_space, self.action_space = reference_env.observation_space, reference_env.action_space
+        observation_space, action_space = reference_env.observation_space, reference_env.action_space
         reference_env.close()
+        if not (isinstance(observation_space, spaces.Box) and isinstance(action_space, spaces.Box)):
+            raise ValueError(f"HiP3 needs Box observation and action spaces; {env_id} has {observation_space}, {action_space}")
+        self.observation_space: spaces.Box = observation_space
+        self.action_space: spaces.Box = action_space
         self.ensemble: ProbabilisticEnsemble | None = None
         self.pool: ParetoPool | None = None
         self.reward_bounds: tuple[float, float] | None = None
@@ -408,14 +414,15 @@ class HiP3:
         # Fresh copies: fine-tuning must not change the pool's own snapshots.
         return [MOSAIC.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen], steps
 
-    def _short_rollouts(self, model: MOSAIC, venv: DummyVecEnv) -> tuple[float, int]:
+    def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, int]:
         """Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and the steps used."""
         returns, steps = [], 0
         for _ in range(self.topk_rollouts):
-            obs, total = venv.reset(), 0.0
+            obs, total = np.asarray(venv.reset()), 0.0
             for _ in range(self.topk_horizon):
                 action, _ = model.predict(obs, deterministic=True)
-                obs, reward, done, _ = venv.step(action)
+                next_obs, reward, done, _ = venv.step(action)
+                obs = np.asarray(next_obs)
                 total += float(reward[0])
                 steps += 1
                 if done[0]:
@@ -461,11 +468,11 @@ class HiP3:
 
     def predict(
         self,
-        observation: np.ndarray,
-        state: Any = None,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
-    ) -> tuple[np.ndarray, None]:
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """
         Act hierarchically: the bandit picks a policy per state, the policy picks the action (SB3's signature).
 
@@ -474,7 +481,8 @@ class HiP3:
         """
         if self.bandit is None or not self.arm_models:
             raise RuntimeError("predict() needs the online policies: call finetune() (or HiP3.load) first")
-        single = np.ndim(observation) == len(self.observation_space.shape)
+        observation = np.asarray(observation)
+        single = observation.ndim == len(self.observation_space.shape)
         actions = self._hierarchical_actions(observation, deterministic)
         return (actions[0] if single else actions), None
 
