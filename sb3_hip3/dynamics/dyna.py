@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
+from sb3_hip3.dynamics.termination import TerminationFn
 
 #: ``action_fn(observations (n, obs_dim)) -> actions (n, action_dim)``: who acts in the model rollouts.
 ActionFn = Callable[[np.ndarray], np.ndarray]
@@ -161,8 +162,11 @@ class DynaCallback(BaseCallback):
 
     :param ensemble: the world model (fitted offline, or fitted here from the first real data).
     :param env_id: gymnasium id (or family) whose termination function the model env uses.
+    :param termination_fn: an explicit termination function instead (for envs outside the known families).
     :param model_train_freq: S_M, real steps between model updates and rollouts.
-    :param rollout_length: k, steps per model rollout.
+    :param rollout_length: k, steps per model rollout (its largest value when ``rollout_schedule`` is given).
+    :param rollout_schedule: MBPO's ``(min_epoch, max_epoch, min_length, max_length)``: k grows linearly from
+        ``min_length`` to ``max_length`` between those epochs (of ``epoch_length`` real steps); ``None`` keeps k fixed.
     :param rollout_batch_size: rollouts per update (the model env's n_envs).
     :param model_retain_epochs: D_M keeps the rollouts of this many epochs of ``epoch_length`` real steps.
     :param epoch_length: real steps per epoch (MBPO: 1000).
@@ -178,9 +182,11 @@ class DynaCallback(BaseCallback):
         self,
         ensemble: ProbabilisticEnsemble,
         env_id: str | None,
+        termination_fn: TerminationFn | None = None,
         model_train_freq: int = 250,
         rollout_length: int = 1,
         rollout_batch_size: int = 50_000,
+        rollout_schedule: tuple[int, int, int, int] | None = None,
         model_retain_epochs: int = 5,
         epoch_length: int = 1000,
         action_fn: ActionFn | None = None,
@@ -194,9 +200,14 @@ class DynaCallback(BaseCallback):
         super().__init__(verbose)
         self.ensemble = ensemble
         self.env_id = env_id
+        self.termination_fn = termination_fn
         self.model_train_freq = model_train_freq
+        if rollout_schedule is not None:
+            rollout_length = max(rollout_schedule[2], rollout_schedule[3])
         self.rollout_length = rollout_length
         self.rollout_batch_size = rollout_batch_size
+        self.rollout_schedule = rollout_schedule
+        self.epoch_length = epoch_length
         self.action_fn = action_fn
         self.reward_fn = reward_fn
         self.train_model = train_model
@@ -229,11 +240,21 @@ class DynaCallback(BaseCallback):
             self.ensemble,
             buffer.sample_states,
             env_id=self.env_id,
+            termination_fn=self.termination_fn,
             horizon=self.rollout_length,
             n_envs=self.rollout_batch_size,
             reward_fn=self.reward_fn,
             seed=self.seed,
         )
+
+    def current_rollout_length(self) -> int:
+        """k at the current real step: MBPO's linear schedule over epochs, or the fixed ``rollout_length``."""
+        if self.rollout_schedule is None:
+            return self.rollout_length
+        min_epoch, max_epoch, min_length, max_length = self.rollout_schedule
+        epoch = self.num_timesteps / self.epoch_length
+        fraction = np.clip((epoch - min_epoch) / max(max_epoch - min_epoch, 1), 0.0, 1.0)
+        return int(np.rint(min_length + fraction * (max_length - min_length)))
 
     def _policy_actions(self, observations: np.ndarray) -> np.ndarray:
         actions, _ = self.model.predict(observations, deterministic=False)
@@ -254,9 +275,11 @@ class DynaCallback(BaseCallback):
         """``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states, appended to D_M."""
         assert self.model_env is not None and self.model_buffer is not None
         action_fn = self.action_fn or self._policy_actions
+        rollout_length = self.current_rollout_length()
+        self.model_env.horizon = rollout_length
         observations = np.asarray(self.model_env.reset())
         uncertainties = []
-        for _ in range(self.rollout_length):
+        for _ in range(rollout_length):
             # Finished rollouts come back already restarted from D_E, so every step is a full batch.
             next_observations, _, _, _ = self.model_env.step(action_fn(observations))
             step = self.model_env.last_transition
@@ -266,5 +289,6 @@ class DynaCallback(BaseCallback):
             )
             uncertainties.append(step.uncertainties.mean())
             observations = np.asarray(next_observations)
+        self.logger.record("model/rollout_length", rollout_length)
         self.logger.record("model/rollout_uncertainty", float(np.mean(uncertainties)))
         self.logger.record("model/model_buffer_size", self.model_buffer.size())

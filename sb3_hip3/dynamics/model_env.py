@@ -205,3 +205,15 @@ class ModelEnvVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+class UncertaintyPenalty:
+    """MOPO's reward ``r_hat - lambda u`` as a :class:`ModelEnvVecEnv` ``reward_fn`` (a class, so it pickles)."""
+
+    def __init__(self, penalty_coef: float) -> None:
+        self.penalty_coef = penalty_coef
+
+    def __call__(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, uncertainty: np.ndarray
+    ) -> np.ndarray:
+        return rewards - self.penalty_coef * uncertainty

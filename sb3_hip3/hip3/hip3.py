@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 from gymnasium import spaces
+from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -73,6 +74,9 @@ class HiP3:
         alpha (in reward units), ``"auto_<x>"`` at x.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
+
+    #: The SB3 class of the pool's policies.
+    pool_algorithm: type[SAC] = MOSAIC
 
     def __init__(
         self,
@@ -255,10 +259,15 @@ class HiP3:
                 log_formats=self.log_formats,
                 seed=None if self.seed is None else self.seed + 1000 * (i + 1),
                 device=self.device,
+                **self._job_overrides(i),
             )
             self._claim_job_dir(job)
             jobs.append(job)
         return jobs
+
+    def _job_overrides(self, index: int) -> dict[str, Any]:
+        """Extra :class:`ReferenceVectorJob` fields for job ``index`` (none for HiP3; baselines change the learner)."""
+        return {}
 
     @staticmethod
     def _claim_job_dir(job: ReferenceVectorJob) -> None:
@@ -395,7 +404,7 @@ class HiP3:
             )
         return env
 
-    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[MOSAIC], int]:
+    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int]:
         """Line 15: top ``n_online_policies`` of the pool; returns the models and the real steps it used."""
         assert self.pool is not None
         k, steps = self.n_online_policies, 0
@@ -407,12 +416,12 @@ class HiP3:
         else:
             scores = []
             for entry in self.pool:
-                score, used = self._short_rollouts(entry.load_model(self.device), venv)
+                score, used = self._short_rollouts(entry.load_model(self.device, self.pool_algorithm), venv)
                 scores.append(score)
                 steps += used
             chosen = [self.pool[int(i)] for i in np.argsort(-np.asarray(scores), kind="stable")[:k]]
         # Fresh copies: fine-tuning must not change the pool's own snapshots.
-        return [MOSAIC.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen], steps
+        return [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen], steps
 
     def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, int]:
         """Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and the steps used."""
@@ -561,7 +570,7 @@ class HiP3:
                         archive.extract("pool.zip", tmp_dir)
                         hip3.pool = ParetoPool.load(os.path.join(tmp_dir, "pool.zip"))
                 hip3.arm_models = [
-                    MOSAIC.load(io.BytesIO(archive.read(f"online/policy-{i}.zip")), device=device)
+                    cls.pool_algorithm.load(io.BytesIO(archive.read(f"online/policy-{i}.zip")), device=device)
                     for i in range(state["n_arms"])
                 ]
                 if state["bandit_class"] is not None:

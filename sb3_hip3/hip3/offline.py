@@ -18,12 +18,16 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
-from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
+
+#: MOSAIC's own constructor arguments, which a SAC job (``penalty_coef`` set) leaves out.
+MOSAIC_ONLY_ARGUMENTS = ("reference_vector", "constraint_threshold", "kappa", "uncertainty_key", "reward_bounds", "similarity")
 
 PROGRESS_FILE = "progress.json"
 CHECKPOINT_FILE = "checkpoint.zip"
@@ -41,6 +45,8 @@ class ReferenceVectorJob:
     :param start_states_path: ``.npy`` of model-rollout start states (the dataset's observations), (N, obs_dim).
     :param env_id: gymnasium id of the task (termination function).
     :param mosaic_kwargs: MOSAIC constructor arguments (reward bounds, kappa, psi, network sizes, ...).
+    :param penalty_coef: when set, the job trains SB3's SAC on ``r_hat - penalty_coef * u`` instead of MOSAIC (the
+        linear-scalarization baseline); the reference vectors are then unused, the budget and snapshots the same.
     """
 
     index: int
@@ -59,6 +65,7 @@ class ReferenceVectorJob:
     n_model_eval_rollouts: int
     model_eval_horizon: int
     mosaic_kwargs: dict[str, Any] = field(default_factory=dict)
+    penalty_coef: float | None = None
     log_formats: tuple[str, ...] = ("csv",)
     seed: int | None = None
     device: str = "auto"
@@ -88,7 +95,7 @@ def _write_json_atomically(path: str, content: Any) -> None:
     os.replace(tmp_path, path)
 
 
-def _save_model_atomically(model: MOSAIC, path: str) -> None:
+def _save_model_atomically(model: SAC, path: str) -> None:
     fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".zip")
     os.close(fd)
     model.save(tmp_path)
@@ -120,26 +127,31 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     )
     progress = read_progress(job.job_dir)
     checkpoint = os.path.join(job.job_dir, CHECKPOINT_FILE)
+    algorithm: type[SAC] = MOSAIC
+    kwargs = {"reference_vector": job.reference_vector, **job.mosaic_kwargs}
+    if job.penalty_coef is not None:
+        algorithm = SAC
+        env.reward_fn = UncertaintyPenalty(job.penalty_coef)
+        kwargs = {key: value for key, value in job.mosaic_kwargs.items() if key not in MOSAIC_ONLY_ARGUMENTS}
     if progress["blocks_done"] > 0:
-        model = MOSAIC.load(checkpoint, env=env, device=job.device)
+        model = algorithm.load(checkpoint, env=env, device=job.device)
         # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
         model.learning_starts = model.num_timesteps + job.mosaic_kwargs.get("learning_starts", 100)
     else:
-        model = MOSAIC(
-            "MlpPolicy", env, reference_vector=job.reference_vector, seed=seed, device=job.device, **job.mosaic_kwargs
-        )
+        model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
     model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
 
     plan = job.plan()
     for block in range(progress["blocks_done"], len(plan)):
         phase, j, vector = plan[block]
-        model.reference_vector = np.asarray(vector, dtype=np.float64)
+        if isinstance(model, MOSAIC):
+            model.reference_vector = np.asarray(vector, dtype=np.float64)
         model.learn(job.block_steps * job.rollout_batch_size, reset_num_timesteps=False)
         if phase != "global":
             name = f"ref{job.index}-{phase}-{j}"
             path = os.path.join(job.job_dir, "snapshots", f"{name}.zip")
             _save_model_atomically(model, path)
-            objectives = model_rollout_objectives(model, eval_env, kappa=model.kappa)
+            objectives = model_rollout_objectives(model, eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
             progress["snapshots"].append(
                 {
                     "name": name,

@@ -1,0 +1,120 @@
+# HiP3 (sb3_hip3 HiP3, Algorithm 1) hyper-parameters, rl-zoo style.
+#
+# `paper` is Table 6 of the paper; every env block merges it and sets the per-env values. A novel-task id
+# (HopperNovel-v4, ...) uses its base env's block. The `mini` and `smoke` presets override keys of the env block:
+# sb3_hip3.common.hyperparams.load_hyperparams("hip3", "Hopper-v4", preset="mini").
+# Keys are exactly the HiP3 constructor's; values the paper does not give are marked "not in Table 6".
+
+paper: &paper
+  # ---- both stages: 2 hidden layers of 256 units, Adam, SAC with auto-tuned alpha (Table 6 a and b)
+  policy: 'MlpPolicy'
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  learning_rate: !!float 3e-4     # also SAC's alpha learning rate
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  ent_coef: 'auto'                # Table 6's cap "max SAC alpha 1.0" has no SB3 counterpart, hence no key
+  # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
+  ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
+  # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.
+  model_fit_kwargs: "dict(max_epochs=None)"
+  model_eval_horizon: 100         # not in Table 6: length of the model rollouts that score each snapshot
+
+  # ---- offline stage, Table 6(a)
+  n_reference_vectors: 5
+  tau_a: 0.1
+  tau_b: 0.9
+  epsilon: 0.05                   # not in Table 6: P3's step for the neighbour vectors v+/- (Alg. 1 line 8)
+  # "Environment steps 5 x (180K + 2 x 10K)" = n (Tg + 2 Tl) Te, and Alg. 1 adds one policy per local block:
+  # n x 2 x Tl = 100 offline policies, so Tl = 10, Te = 1000, Tg = 180.
+  n_global_blocks: 180            # Tg
+  n_local_blocks: 10              # Tl
+  block_steps: 1000               # Te, in model VecEnv steps; one gradient update each ("updates per step 1")
+  n_offline_policies: 100         # K_off: every policy Alg. 1 produces
+  offline_rollout_batch_size: 50  # parallel model rollouts (the model VecEnv's n_envs)
+  kappa: 1.5                      # not in Table 6: temperature of u_hat = exp(-u / kappa), P3's value
+  # Table 6(a) literally. On the paper's cosine scale it never binds (cos(J, v) >= 0 for objectives in [0, 1]^2), so
+  # the correction stage never runs; MOSAIC's default and the mini / smoke presets use cos(10 deg) = 0.985 instead
+  # (README, "MOSAIC").
+  constraint_threshold: -0.999
+  n_model_eval_rollouts: 50       # not in Table 6: model rollouts measuring each policy's (J_r, J_u)
+
+  # ---- online stage, Table 6(b)
+  n_timesteps: 100000             # 100 epochs x 1000 environment steps; the top-K rollouts count against it
+  n_online_policies: 5            # K_on
+  # Top-K by online rollouts (A.15, Table 10); the paper's n and h are missing from its text ("setting and").
+  topk_method: 'online'
+  topk_rollouts: 1
+  topk_horizon: 100
+  bandit: 'linucb'
+  # Not in Table 6: omega (confidence weight, Eq. 8) and the learning rate gamma < 1 of Eq. 9.
+  bandit_kwargs: "dict(omega=1.0, learning_rate=0.1)"
+  model_train_freq: 500           # S_M
+  model_retain_epochs: 5
+  online_rollout_length: 1
+  online_rollout_batch_size: 50000
+  real_ratio: 0.05                # not in Table 6: MBPO's share of real transitions in a batch
+  eval_freq: 1000                 # one evaluation per epoch
+  n_eval_episodes: 10             # PROTOCOL.md: mean of 10 deterministic episodes
+
+Hopper-v4:
+  <<: *paper
+  offline_rollout_length: 5
+  gradient_steps: 15              # online updates per step
+
+HalfCheetah-v4:
+  <<: *paper
+  offline_rollout_length: 3
+  gradient_steps: 15
+
+Walker2d-v4:
+  <<: *paper
+  offline_rollout_length: 1
+  gradient_steps: 20
+
+# Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
+# updates and 10 policies; online: 10,000 real steps with 5 updates each.
+mini:
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
+  model_fit_kwargs: "dict(max_epochs=20)"
+  model_eval_horizon: 50
+  n_global_blocks: 18
+  n_local_blocks: 1
+  block_steps: 200
+  n_offline_policies: 10
+  constraint_threshold: 0.985     # cos(10 deg), see the paper block
+  n_model_eval_rollouts: 20
+  n_timesteps: 10000
+  n_online_policies: 3
+  topk_horizon: 50                # 10 policies x 50 steps: 5% of the budget, as 100 x 100 is of the paper's
+  model_train_freq: 1000
+  online_rollout_batch_size: 5000
+  gradient_steps: 5
+  eval_freq: 1000
+  n_eval_episodes: 5
+
+# Seconds: tests. Offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps.
+smoke:
+  policy_kwargs: "dict(net_arch=[32, 32])"
+  ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
+  model_fit_kwargs: "dict(max_epochs=5)"
+  model_eval_horizon: 10
+  batch_size: 32
+  n_reference_vectors: 2
+  n_global_blocks: 2
+  n_local_blocks: 1
+  block_steps: 25
+  n_offline_policies: 4
+  offline_rollout_batch_size: 10
+  constraint_threshold: 0.985
+  n_model_eval_rollouts: 4
+  n_timesteps: 300
+  n_online_policies: 2
+  topk_horizon: 10
+  model_train_freq: 100
+  model_retain_epochs: 1
+  online_rollout_batch_size: 100
+  gradient_steps: 1
+  eval_freq: 150
+  n_eval_episodes: 1
