@@ -22,15 +22,13 @@ import pandas as pd
 import torch as th
 import yaml
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
+from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
-from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
@@ -104,37 +102,9 @@ def write_atomically(path: str, text: str) -> None:
 
 
 def write_evaluations(folder: str, env_id: str, records: list[dict[str, Any]]) -> pd.DataFrame:
-    frame = pd.DataFrame(records, columns=["online_steps", "return", "normalized_score"])
+    frame = pd.DataFrame(records, columns=list(EVALUATION_COLUMNS))
     write_atomically(os.path.join(folder, "evaluations.csv"), frame.to_csv(index=False))
     return frame
-
-
-class RealEnvEvaluation(BaseCallback):
-    """Every ``eval_freq`` steps (and at the end), the mean return of deterministic episodes on a real env."""
-
-    def __init__(self, eval_env: gym.Env, env_id: str, eval_freq: int, n_eval_episodes: int, steps_per_call: int = 1):
-        super().__init__()
-        self.eval_env, self.env_id = eval_env, env_id
-        self.eval_freq, self.n_eval_episodes, self.steps_per_call = eval_freq, n_eval_episodes, steps_per_call
-        self.records: list[dict[str, Any]] = []
-
-    def _evaluate(self) -> None:
-        mean_return, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True)
-        score = float(normalized_score(self.env_id, mean_return))
-        self.records.append(
-            {"online_steps": self.num_timesteps // self.steps_per_call, "return": mean_return, "normalized_score": score}
-        )
-        self.logger.record("eval/mean_reward", mean_return)
-        self.logger.record("eval/normalized_score", score)
-
-    def _on_step(self) -> bool:
-        if (self.num_timesteps // self.steps_per_call) % self.eval_freq == 0:
-            self._evaluate()
-        return True
-
-    def _on_training_end(self) -> None:
-        if not self.records or self.records[-1]["online_steps"] != self.num_timesteps // self.steps_per_call:
-            self._evaluate()
 
 
 def train_hip3(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str, dataset: OfflineDataset) -> list[dict]:
@@ -201,8 +171,8 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     model = MOSAIC(policy, model_env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
     model.set_logger(configure(folder, ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"]))
     # The real env only measures the learning curve; MOSAIC itself learns from the model alone.
-    evaluation = RealEnvEvaluation(
-        Monitor(gym.make(args.online_env or args.env)), args.env, eval_freq, n_eval_episodes, rollout_batch_size
+    evaluation = EvaluationCallback(
+        Monitor(gym.make(args.online_env or args.env)), args.env, eval_freq, n_eval_episodes, steps_per_call=rollout_batch_size
     )
     model.learn(n_timesteps * rollout_batch_size, callback=evaluation, progress_bar=args.verbose > 0)
     model.save(os.path.join(folder, "mosaic.zip"))
@@ -221,7 +191,7 @@ def train_sac(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str
     online_env = args.online_env or args.env
     model = SAC(policy, Monitor(gym.make(online_env)), seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
     model.set_logger(configure(folder, ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"]))
-    evaluation = RealEnvEvaluation(Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes)
+    evaluation = EvaluationCallback(Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes)
     model.learn(n_timesteps, callback=evaluation, progress_bar=args.verbose > 0)
     model.save(os.path.join(folder, "sac.zip"))
     frame = write_evaluations(folder, online_env, evaluation.records)

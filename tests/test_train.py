@@ -27,7 +27,7 @@ def test_hip3_smoke_run_writes_every_artifact(tmp_path, capsys):
         assert os.path.exists(os.path.join(folder, name)), name
     assert os.path.exists(os.path.join(data_dir, "hopper-random.npz"))
     evaluations = pd.read_csv(os.path.join(folder, "evaluations.csv"))
-    assert list(evaluations.columns) == ["online_steps", "return", "normalized_score"]
+    assert {"online_steps", "return", "normalized_score"} <= set(evaluations.columns)
     assert evaluations["online_steps"].iloc[-1] == 300
     for picture in ("pareto_front.png", "learning_curve.png", "bandit_heatmap.png"):
         assert read_png(os.path.join(folder, picture)).shape[0] > 100

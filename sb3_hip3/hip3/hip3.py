@@ -6,7 +6,6 @@ import multiprocessing
 import os
 import pickle
 import tempfile
-import time
 import zipfile
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -19,16 +18,15 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
 from sb3_hip3.common.bandits import BaseBandit, make_bandit
+from sb3_hip3.common.evaluation import EvaluationCallback
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
-from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
@@ -340,6 +338,7 @@ class HiP3:
         eval_env: gym.Env | str | None = None,
         callback: BaseCallback | None = None,
         progress_bar: bool = False,
+        log_dir: str | None = None,
     ) -> "HiP3":
         """
         Fine-tune the pool online for ``total_timesteps`` real steps, the top-K selection rollouts included.
@@ -349,6 +348,8 @@ class HiP3:
         :param eval_env: env for the evaluations every ``eval_freq`` steps (not counted in the budget); default: a
             new instance of ``env``'s id, or of ``env_id``.
         :param callback: extra SB3 callback(s) of the online learner.
+        :param log_dir: folder of the online SB3 logs (default: ``<run_dir>/online``); fine-tuning the same pool on
+            several tasks at once needs one each.
         """
         if self.pool is None:
             raise RuntimeError("finetune() needs a pool: call learn_offline() (or HiP3.load) first")
@@ -366,7 +367,7 @@ class HiP3:
         obs_dim = int(np.prod(self.observation_space.shape))
         bandit_kwargs = {"seed": self.seed, **self.bandit_kwargs}
         self.bandit = make_bandit(self.bandit_name, len(self.arm_models), obs_dim, **bandit_kwargs)  # line 16
-        learner = self._make_learner(venv, total_timesteps)
+        learner = self._make_learner(venv, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
         bandit_callback = BanditCallback(self.bandit)
         dyna_callback = DynaCallback(  # lines 18-21
             self.ensemble,
@@ -379,10 +380,13 @@ class HiP3:
             fit_kwargs=self.model_fit_kwargs,
             seed=self.seed,
         )
-        evaluation = OnlineEvaluationCallback(self, eval_env, self.eval_freq, self.n_eval_episodes, self.topk_steps)
+        evaluation = EvaluationCallback(
+            eval_env, self.env_id, self.eval_freq, self.n_eval_episodes, policy=self, step_offset=self.topk_steps
+        )
         callbacks = [bandit_callback, dyna_callback, evaluation] + ([callback] if callback is not None else [])
         learner.learn(total_timesteps - self.topk_steps, callback=CallbackList(callbacks), progress_bar=progress_bar)
         self.bandit_probabilities = np.array(bandit_callback.probabilities)
+        self.evaluations = evaluation.records
         return self
 
     def _online_vec_env(self, env: gym.Env | VecEnv | str) -> DummyVecEnv:
@@ -439,7 +443,7 @@ class HiP3:
             returns.append(total)
         return float(np.mean(returns)), steps
 
-    def _make_learner(self, venv: DummyVecEnv, total_timesteps: int) -> HierarchicalSAC:
+    def _make_learner(self, venv: DummyVecEnv, total_timesteps: int, log_dir: str) -> HierarchicalSAC:
         learner = HierarchicalSAC(
             self.arm_models,
             venv,
@@ -459,7 +463,7 @@ class HiP3:
             verbose=self.verbose,
         )
         formats = ["stdout", *self.log_formats] if self.verbose else list(self.log_formats)
-        learner.set_logger(configure(os.path.join(self.run_dir, "online"), formats))
+        learner.set_logger(configure(log_dir, formats))
         return learner
 
     # ================================================================== acting
@@ -583,50 +587,3 @@ class HiP3:
         except (zipfile.BadZipFile, KeyError, json.JSONDecodeError, pickle.UnpicklingError, ValueError) as error:
             raise ValueError(f"{path} is not a readable HiP3 zip: {error}") from error
         return hip3
-
-
-class OnlineEvaluationCallback(BaseCallback):
-    """
-    Evaluate the hierarchical policy every ``eval_freq`` online steps (and before the first) on ``eval_env``.
-
-    Appends ``{"online_steps", "return", "return_std", "normalized_score"}`` to ``hip3.evaluations`` and logs
-    ``eval/mean_reward`` and ``eval/normalized_score``. ``online_steps`` counts every real step, the top-K selection
-    rollouts (``step_offset``) included; the evaluation episodes themselves are not part of the budget.
-    """
-
-    def __init__(self, hip3: HiP3, eval_env: gym.Env, eval_freq: int, n_eval_episodes: int, step_offset: int = 0) -> None:
-        super().__init__()
-        self.hip3 = hip3
-        self.eval_env = eval_env
-        self.eval_freq = eval_freq
-        self.n_eval_episodes = n_eval_episodes
-        self.step_offset = step_offset
-
-    def _evaluate(self) -> None:
-        start = time.perf_counter()
-        returns, _ = evaluate_policy(
-            self.hip3, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
-        )
-        mean_return = float(np.mean(returns))
-        record = {
-            "online_steps": self.step_offset + self.num_timesteps,
-            "return": mean_return,
-            "return_std": float(np.std(returns)),
-            "normalized_score": float(normalized_score(self.hip3.env_id, mean_return)),
-        }
-        self.hip3.evaluations.append(record)
-        self.logger.record("eval/mean_reward", mean_return)
-        self.logger.record("eval/normalized_score", record["normalized_score"])
-        self.logger.record("eval/time_s", time.perf_counter() - start)
-
-    def _on_training_start(self) -> None:
-        self._evaluate()
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.eval_freq == 0:
-            self._evaluate()
-        return True
-
-    def _on_training_end(self) -> None:
-        if self.hip3.evaluations[-1]["online_steps"] != self.step_offset + self.num_timesteps:
-            self._evaluate()

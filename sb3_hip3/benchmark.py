@@ -1,0 +1,543 @@
+"""
+The benchmark protocol (PROTOCOL.md) as a list of independent, resumable jobs on a local process pool.
+
+    python -m sb3_hip3.benchmark --preset mini --data-dir ../shared/datasets --seeds 0 1 2 --jobs 2
+
+Jobs are (method, dataset, task, seed). Offline artifacts (datasets, ensembles, pools, MOPO policies) are computed once
+per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` and is
+never rerun; an interrupted benchmark started again goes on with what is missing. Results go to
+``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of the final normalized score
+per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve PNG per cell.
+
+Every method gets the same scaled budget, taken from ``hyperparams/hip3.yml``'s preset: the same online env steps
+(HiP3's top-K rollouts included), the same updates per env step, the same offline updates where there is an offline
+stage, and the same network sizes.
+"""
+
+import argparse
+import contextlib
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from tqdm.auto import tqdm
+
+import sb3_hip3  # noqa: F401  (registers the novel envs)
+from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
+from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
+from sb3_hip3.common.evaluation import EvaluationCallback
+from sb3_hip3.common.families import env_family
+from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
+from sb3_hip3.data import DATASET_KINDS, load_dataset, make_dataset
+from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+from sb3_hip3.envs import novel_env_id
+from sb3_hip3.hip3 import HiP3
+
+METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool")
+DEFAULT_METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo")
+#: The datasets x envs tracked first (PROTOCOL.md).
+TRACKED_CELLS = (
+    ("Hopper-v4", "random"),
+    ("Hopper-v4", "medium-replay"),
+    ("HalfCheetah-v4", "random"),
+    ("HalfCheetah-v4", "medium-replay"),
+)
+TASKS = ("same", "novel")
+FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
+#: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
+ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
+    "bandit": {f"bandit={name}": {"bandit": name} for name in ("linucb", "best", "ucb", "ucb_tuned", "exp_weight")},
+    "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
+    "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
+    "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
+    "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model")},
+    "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
+}
+#: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
+ONLINE_ONLY_KEYS = frozenset(
+    (
+        "n_timesteps",
+        "n_online_policies",
+        "topk_method",
+        "topk_rollouts",
+        "topk_horizon",
+        "bandit",
+        "bandit_kwargs",
+        "model_train_freq",
+        "model_retain_epochs",
+        "online_rollout_length",
+        "online_rollout_batch_size",
+        "real_ratio",
+        "gradient_steps",
+        "ent_coef",
+        "eval_freq",
+        "n_eval_episodes",
+    )
+)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: ``kind`` is ``"dataset"``, ``"ensemble"``, ``"offline"`` or ``"online"``."""
+
+    kind: str
+    method: str
+    env_id: str
+    dataset: str
+    seed: int
+    task: str = ""
+    variant: str = ""
+    overrides: tuple[tuple[str, Any], ...] = field(default=())
+
+    @property
+    def name(self) -> str:
+        parts = [self.kind, self.method, env_family(self.env_id), self.dataset, self.task, self.variant, f"seed{self.seed}"]
+        return "-".join(part.replace(" ", "_").replace("=", "") for part in parts if part)
+
+
+@dataclass
+class Layout:
+    """Where a benchmark keeps its files, all under ``root`` (``<out>/<preset>``)."""
+
+    root: str
+    data_dir: str | None
+
+    def dataset_path(self, env_id: str, kind: str) -> str:
+        name = f"{env_family(env_id)}-{kind}.npz"
+        if self.data_dir is not None and os.path.exists(os.path.join(self.data_dir, name)):
+            return os.path.join(self.data_dir, name)
+        return os.path.join(self.root, "datasets", name)
+
+    def artifacts(self, env_id: str, kind: str, seed: int) -> str:
+        return os.path.join(self.root, "artifacts", f"{env_family(env_id)}-{kind}", f"seed{seed}")
+
+    def ensemble_path(self, env_id: str, kind: str, seed: int) -> str:
+        return os.path.join(self.artifacts(env_id, kind, seed), "ensemble.pt")
+
+    def offline_dir(self, job: Job) -> str:
+        key = hashlib.sha1(json.dumps(offline_overrides(job), sort_keys=True).encode()).hexdigest()[:8]
+        return os.path.join(self.artifacts(job.env_id, job.dataset, job.seed), f"{job.method}-{key}")
+
+    def job_dir(self, job: Job) -> str:
+        return os.path.join(self.root, "jobs", job.name)
+
+
+def offline_overrides(job: Job) -> dict[str, Any]:
+    return {key: value for key, value in job.overrides if key not in ONLINE_ONLY_KEYS}
+
+
+def preset_settings(env_id: str, preset: str, overrides: Iterable[tuple[str, Any]] = ()) -> dict[str, Any]:
+    """HiP3's preset hyper-parameters for ``env_id``: the budget every method is given."""
+    settings = load_hyperparams("hip3", env_id, preset=preset)
+    settings.pop("policy", None)
+    settings.update(dict(overrides))
+    if "n_reference_vectors" in dict(overrides):
+        # Table 9: the offline budget is fixed and split evenly over the reference vectors.
+        default_n = load_hyperparams("hip3", env_id, preset=preset)["n_reference_vectors"]
+        settings["n_global_blocks"] = max(1, round(settings["n_global_blocks"] * default_n / settings["n_reference_vectors"]))
+    return settings
+
+
+def budget(settings: dict[str, Any]) -> dict[str, int]:
+    """The real budgets of a preset: offline gradient updates, online env steps, updates per env step."""
+    per_vector = settings["n_global_blocks"] + 2 * settings["n_local_blocks"]
+    return {
+        "offline_updates": settings["n_reference_vectors"] * per_vector * settings["block_steps"],
+        "online_steps": settings["n_timesteps"],
+        "updates_per_step": settings["gradient_steps"],
+    }
+
+
+# ====================================================================== what a job does
+
+
+def _sac_kwargs(settings: dict[str, Any], seed: int) -> dict[str, Any]:
+    return {
+        "learning_rate": settings["learning_rate"],
+        "batch_size": settings["batch_size"],
+        "gamma": settings["gamma"],
+        "tau": settings["tau"],
+        "policy_kwargs": settings["policy_kwargs"],
+        "seed": seed,
+        "device": "cpu",
+    }
+
+
+def _hip3(job: Job, layout: Layout, preset: str) -> HiP3:
+    settings = preset_settings(job.env_id, preset, job.overrides)
+    settings.pop("n_timesteps")
+    run_dir = layout.offline_dir(job)
+    os.makedirs(os.path.join(run_dir, "model"), exist_ok=True)
+    shared_model = os.path.join(run_dir, "model", "ensemble.pt")
+    if not os.path.exists(shared_model):
+        shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), shared_model)
+    algorithm = LinearScalarizationPool if job.method == "ls_pool" else HiP3
+    return algorithm(job.env_id, run_dir=run_dir, n_jobs=1, seed=job.seed, device="cpu", verbose=0, **settings)
+
+
+def run_dataset_job(job: Job, layout: Layout, preset: str) -> None:
+    sizes = {"smoke": 2_000, "mini": 100_000, "paper": 1_000_000}
+    size = None if job.dataset == "medium-replay" else sizes[preset]
+    cache = os.path.join(layout.root, "datasets", "cache")
+    make_dataset(job.env_id, job.dataset, size, seed=0, cache_dir=cache).save(layout.dataset_path(job.env_id, job.dataset))
+
+
+def run_ensemble_job(job: Job, layout: Layout, preset: str) -> None:
+    settings = preset_settings(job.env_id, preset)
+    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
+    env = gym.make(job.env_id)
+    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
+    ensemble = ProbabilisticEnsemble(
+        env.observation_space, env.action_space, seed=job.seed, device="cpu", **settings["ensemble_kwargs"]
+    )
+    ensemble.fit(dataset, **settings["model_fit_kwargs"])
+    ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
+
+
+def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
+    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
+    if job.method in ("hip3", "ls_pool"):
+        _hip3(job, layout, preset).learn_offline(dataset)
+        return
+    # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
+    settings = preset_settings(job.env_id, preset)
+    horizon, penalty = MOPO_CONFIGS.get((env_family(job.env_id), job.dataset), (5, 1.0))
+    ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device="cpu")
+    n_envs = settings["offline_rollout_batch_size"]
+    model_env = ModelEnvVecEnv(
+        ensemble, dataset.observations, env_id=job.env_id, horizon=horizon, n_envs=n_envs, seed=job.seed
+    )
+    mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **_sac_kwargs(settings, job.seed))
+    mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
+    mopo.learn(budget(settings)["offline_updates"] * n_envs)
+    _atomic_save(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
+
+
+def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]]:
+    settings = preset_settings(job.env_id, preset, job.overrides)
+    task_env = job.env_id if job.task == "same" else novel_env_id(job.env_id)
+    log_dir = os.path.join(layout.job_dir(job), "logs")
+    if job.method in ("hip3", "ls_pool"):
+        hip3 = _hip3(job, layout, preset)
+        hip3.learn_offline(load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id))
+        hip3.finetune(task_env, settings["n_timesteps"], log_dir=log_dir)
+        return hip3.evaluations
+    env = Monitor(gym.make(task_env))
+    sac_kwargs = {**_sac_kwargs(settings, job.seed), "gradient_steps": settings["gradient_steps"]}
+    warmup = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    if job.method == "sac":
+        model: SAC = SAC("MlpPolicy", env, learning_starts=warmup, **sac_kwargs)
+    else:
+        mbpo_kwargs = {
+            "env_id": job.env_id,
+            "ensemble_kwargs": settings["ensemble_kwargs"],
+            "model_train_freq": settings["model_train_freq"],
+            "rollout_schedule": MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
+            "rollout_batch_size": settings["online_rollout_batch_size"],
+            "model_retain_epochs": settings["model_retain_epochs"],
+            "real_ratio": settings["real_ratio"],
+            "model_fit_kwargs": settings["model_fit_kwargs"],
+            **sac_kwargs,
+        }
+        if job.method == "mbpo":
+            model = MBPO("MlpPolicy", env, learning_starts=warmup, **mbpo_kwargs)
+        else:
+            offline_job = Job("offline", "mopo_mbpo", job.env_id, job.dataset, job.seed)
+            mopo = MOPO.load(os.path.join(layout.offline_dir(offline_job), "mopo.zip"), device="cpu")
+            ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device="cpu")
+            model = MBPO.from_offline(mopo, env, ensemble, learning_starts=0, **mbpo_kwargs)
+    model.set_logger(configure(log_dir, ["csv"]))
+    evaluation = EvaluationCallback(
+        Monitor(gym.make(task_env)), job.env_id, settings["eval_freq"], settings["n_eval_episodes"]
+    )
+    model.learn(settings["n_timesteps"], callback=evaluation)
+    return evaluation.records
+
+
+def _atomic_save(model: SAC, path: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".zip")
+    os.close(fd)
+    model.save(tmp_path)
+    os.replace(tmp_path, path)
+
+
+def _write_json(path: str, content: Any) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+    with os.fdopen(fd, "w") as file:
+        json.dump(content, file, indent=2)
+    os.replace(tmp_path, path)
+
+
+def execute(job: Job, layout: Layout, preset: str) -> str:
+    """Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name."""
+    th.set_num_threads(1)
+    job_dir = layout.job_dir(job)
+    os.makedirs(job_dir, exist_ok=True)
+    start = time.perf_counter()
+    with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
+        try:
+            runner = {"dataset": run_dataset_job, "ensemble": run_ensemble_job, "offline": run_offline_job}.get(job.kind)
+            records = run_online_job(job, layout, preset) if runner is None else runner(job, layout, preset)
+        except Exception:
+            traceback.print_exc()
+            raise
+    result = {"job": asdict(job), "wall_s": time.perf_counter() - start, "records": records or []}
+    _write_json(os.path.join(job_dir, "done.json"), result)
+    return job.name
+
+
+# ====================================================================== the plan
+
+
+def plan(
+    preset: str,
+    cells: Sequence[tuple[str, str]],
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    methods: Sequence[str],
+    ablation: str | None,
+    layout: Layout,
+) -> list[list[Job]]:
+    """The jobs in dependency stages: datasets, ensembles, offline stages, online runs (each stage parallel)."""
+    variants: list[tuple[str, str, dict[str, Any]]] = [(method, "", {}) for method in methods]
+    if ablation is not None:
+        variants = [("hip3", name, overrides) for name, overrides in ABLATIONS[ablation].items()]
+    datasets, ensembles, offline, online = [], [], [], []
+    for env_id, kind in cells:
+        if not os.path.exists(layout.dataset_path(env_id, kind)):
+            datasets.append(Job("dataset", "", env_id, kind, 0))
+        for seed in seeds:
+            needs_model = any(method != "sac" and method != "mbpo" for method, _, _ in variants)
+            if needs_model:
+                ensembles.append(Job("ensemble", "", env_id, kind, seed))
+            offline_keys = set()
+            for method, variant, overrides in variants:
+                overrides_tuple = tuple(sorted(overrides.items()))
+                if method in ("hip3", "ls_pool", "mopo_mbpo"):
+                    candidate = Job("offline", method, env_id, kind, seed, variant=variant, overrides=overrides_tuple)
+                    key = layout.offline_dir(candidate)
+                    if key not in offline_keys:
+                        offline_keys.add(key)
+                        offline.append(candidate)
+                for task in tasks:
+                    online.append(Job("online", method, env_id, kind, seed, task, variant, overrides_tuple))
+    return [stage for stage in (datasets, ensembles, offline, online) if stage]
+
+
+def run_benchmark(
+    preset: str = "mini",
+    out_dir: str = "benchmarks/results",
+    data_dir: str | None = None,
+    cells: Sequence[tuple[str, str]] = TRACKED_CELLS,
+    tasks: Sequence[str] = TASKS,
+    seeds: Sequence[int] = (0, 1, 2),
+    methods: Sequence[str] = DEFAULT_METHODS,
+    ablation: str | None = None,
+    jobs: int = 2,
+    progress_bar: bool = True,
+    command: str | None = None,
+) -> pd.DataFrame:
+    """
+    Run (or resume) the benchmark and write ``runs.csv``, ``REPORT.md`` and the curves under ``<out_dir>/<preset>``.
+
+    :param command: the command line to quote in the report.
+    :return: the runs table (one row per evaluation of every finished online job).
+    """
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"Unknown methods {sorted(unknown)}: expected some of {', '.join(METHODS)}")
+    if ablation is not None and ablation not in ABLATIONS:
+        raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
+    root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
+    layout = Layout(root, data_dir)
+    stages = plan(preset, cells, tasks, seeds, methods, ablation, layout)
+    todo = [[job for job in stage if not os.path.exists(os.path.join(layout.job_dir(job), "done.json"))] for stage in stages]
+    bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)
+    bar.update(sum(len(stage) for stage in stages) - sum(len(stage) for stage in todo))
+    failures: list[str] = []
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as executor:
+        for stage in todo:
+            futures: dict[Future, Job] = {executor.submit(execute, job, layout, preset): job for job in stage}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    bar.update(1)
+                    if future.exception() is not None:
+                        failures.append(
+                            f"{futures[future].name}: {future.exception()!r} (see {layout.job_dir(futures[future])}/log.txt)"
+                        )
+            if failures:
+                break
+    bar.close()
+    runs = collect_runs(layout)
+    write_report(layout, runs, preset, ablation, command)
+    if failures:
+        raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures))
+    return runs
+
+
+# ====================================================================== results
+
+
+def collect_runs(layout: Layout) -> pd.DataFrame:
+    """Every evaluation of every finished online job, written to ``runs.csv`` (atomically)."""
+    rows = []
+    jobs_dir = os.path.join(layout.root, "jobs")
+    for name in sorted(os.listdir(jobs_dir)) if os.path.isdir(jobs_dir) else []:
+        done = os.path.join(jobs_dir, name, "done.json")
+        if not os.path.exists(done):
+            continue
+        with open(done) as file:
+            result = json.load(file)
+        job = result["job"]
+        if job["kind"] != "online":
+            continue
+        method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
+        for record in result["records"]:
+            rows.append(
+                {
+                    "method": method,
+                    "env": job["env_id"],
+                    "dataset": job["dataset"],
+                    "task": job["task"],
+                    "seed": job["seed"],
+                    "online_steps": record["online_steps"],
+                    "normalized_score": record["normalized_score"],
+                    "return": record["return"],
+                    "wall_s": result["wall_s"],
+                }
+            )
+    runs = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+    os.makedirs(layout.root, exist_ok=True)
+    fd, tmp_path = tempfile.mkstemp(dir=layout.root, suffix=".tmp")
+    with os.fdopen(fd, "w") as file:
+        runs.to_csv(file, index=False)
+    os.replace(tmp_path, os.path.join(layout.root, "runs.csv"))
+    return runs
+
+
+def summary_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """Final normalized score per (env, dataset, task) x method: mean, std and number of seeds."""
+    final = runs.sort_values("online_steps").groupby(["method", "env", "dataset", "task", "seed"]).tail(1)
+    grouped = final.groupby(["env", "dataset", "task", "method"])["normalized_score"]
+    return grouped.agg(["mean", "std", "count"]).reset_index()
+
+
+def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str | None, command: str | None = None) -> None:
+    """``REPORT.md`` with the summary table (best mean per row in bold), the budgets, and a learning-curve PNG per cell."""
+    lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
+    if command:
+        lines += [f"Command: `{command}`", ""]
+    lines += [
+        "Final D4RL normalized score (mean ± std over seeds, n = seeds finished); best mean per row in bold.",
+        "",
+    ]
+    if runs.empty:
+        lines.append("No finished online job yet.")
+    else:
+        table = summary_table(runs)
+        methods = sorted(table["method"].unique())
+        lines.append("| env | dataset | task | " + " | ".join(methods) + " |")
+        lines.append("|---|---|---|" + "---|" * len(methods))
+        for (env, dataset, task), cell in table.groupby(["env", "dataset", "task"]):
+            best = cell["mean"].max()
+            entries = []
+            for method in methods:
+                row = cell[cell["method"] == method]
+                if row.empty:
+                    entries.append("-")
+                    continue
+                mean, std, count = row["mean"].iloc[0], row["std"].iloc[0], int(row["count"].iloc[0])
+                text = f"{mean:.1f} ± {0.0 if np.isnan(std) else std:.1f} (n={count})"
+                entries.append(f"**{text}**" if mean == best and len(cell) > 1 else text)
+            lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
+        _plot_curves(layout, runs)
+    env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
+    preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))
+    rows = (
+        ("offline gradient updates (HiP3: n (Tg + 2 Tl) Te; MOPO and the LS pool the same)", "offline_updates"),
+        ("online env steps (top-K rollouts included)", "online_steps"),
+        ("updates per env step", "updates_per_step"),
+    )
+    lines += ["", "## Budgets (every method the same)", "", f"| | `{preset}` | Table 6 (`paper`) |", "|---|---|---|"]
+    lines += [f"| {label} | {preset_budget[key]:,} | {paper_budget[key]:,} |" for label, key in rows]
+    lines.append("")
+    os.makedirs(layout.root, exist_ok=True)
+    fd, tmp_path = tempfile.mkstemp(dir=layout.root, suffix=".tmp")
+    with os.fdopen(fd, "w") as file:
+        file.write("\n".join(line for line in lines) + "\n")
+    os.replace(tmp_path, os.path.join(layout.root, "REPORT.md"))
+
+
+def _plot_curves(layout: Layout, runs: pd.DataFrame) -> None:
+    from sb3_hip3.plots import plot_learning_curves
+
+    for (env, dataset, task), cell in runs.groupby(["env", "dataset", "task"]):
+        curves = {method: frame[["seed", "online_steps", "normalized_score"]] for method, frame in cell.groupby("method")}
+        path = os.path.join(layout.root, "curves", f"{env_family(env)}-{dataset}-{task}.png")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        plot_learning_curves(curves, path, title=f"{env} {dataset}, {task} task")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sb3_hip3.benchmark", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", choices=PRESETS, default="mini")
+    parser.add_argument("--data-dir", default=None, help="folder of ready <family>-<kind>.npz datasets")
+    parser.add_argument("--out", default="benchmarks/results", help="results root (default: %(default)s)")
+    parser.add_argument("--only", nargs="+", default=None, help="cells as <family>-<kind>, e.g. hopper-random walker2d-medium")
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS))
+    parser.add_argument("--ablation", choices=sorted(ABLATIONS), default=None)
+    parser.add_argument("--jobs", type=int, default=2, help="parallel processes (one torch thread each)")
+    args = parser.parse_args(argv)
+    cells = list(TRACKED_CELLS)
+    if args.only:
+        cells = []
+        for name in args.only:
+            family, _, kind = name.partition("-")
+            if family not in FAMILY_ENV_IDS or kind not in DATASET_KINDS:
+                parser.error(f"unknown cell {name!r}: expected <{'|'.join(FAMILY_ENV_IDS)}>-<{'|'.join(DATASET_KINDS)}>")
+            cells.append((FAMILY_ENV_IDS[family], kind))
+    command = "python -m sb3_hip3.benchmark " + " ".join(sys.argv[1:] if argv is None else argv)
+    runs = run_benchmark(
+        args.preset,
+        args.out,
+        args.data_dir,
+        cells,
+        args.tasks,
+        args.seeds,
+        args.methods,
+        args.ablation,
+        args.jobs,
+        command=command,
+    )
+    print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

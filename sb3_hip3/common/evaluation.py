@@ -1,0 +1,92 @@
+"""Learning curves on a real env: mean return and D4RL normalized score at fixed points of the online budget."""
+
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.type_aliases import PolicyPredictor
+
+from sb3_hip3.common.scores import normalized_score
+
+#: The columns of an evaluation record (``evaluations.csv``).
+EVALUATION_COLUMNS = ("online_steps", "return", "return_std", "normalized_score")
+
+
+class EvaluationCallback(BaseCallback):
+    """
+    Every ``eval_freq`` steps (and before the first and after the last) the mean return of ``n_eval_episodes``
+    deterministic episodes of ``policy`` on ``eval_env``, with its D4RL normalized score.
+
+    Records ``{"online_steps", "return", "return_std", "normalized_score"}`` in ``records`` and logs ``eval/mean_reward``
+    and ``eval/normalized_score``. The evaluation episodes are measurement, not part of the learner's budget.
+
+    :param eval_env: the env to evaluate on (a ``Monitor``-wrapped env avoids SB3's warning).
+    :param env_id: id or family the normalized score refers to.
+    :param eval_freq: steps between evaluations, in units of ``online_steps``.
+    :param n_eval_episodes: episodes per evaluation (PROTOCOL.md: 10).
+    :param policy: what acts (anything with SB3's ``predict``); default: the learner itself.
+    :param step_offset: real steps spent before this learner started (e.g. HiP3's top-K rollouts), added to its
+        ``num_timesteps`` so that ``online_steps`` counts the whole budget.
+    :param steps_per_call: learner timesteps per ``online_steps`` unit (a model VecEnv's n_envs, for MOSAIC).
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env,
+        env_id: str,
+        eval_freq: int,
+        n_eval_episodes: int = 10,
+        policy: PolicyPredictor | None = None,
+        step_offset: int = 0,
+        steps_per_call: int = 1,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.eval_env = eval_env
+        self.env_id = env_id
+        self.eval_freq = eval_freq
+        self.n_eval_episodes = n_eval_episodes
+        self.policy = policy
+        self.step_offset = step_offset
+        self.steps_per_call = steps_per_call
+        self.records: list[dict[str, Any]] = []
+
+    @property
+    def online_steps(self) -> int:
+        return self.step_offset + self.num_timesteps // self.steps_per_call
+
+    def evaluate(self) -> dict[str, Any]:
+        start = time.perf_counter()
+        policy = self.policy if self.policy is not None else self.model
+        returns, _ = evaluate_policy(
+            policy, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
+        )
+        mean_return = float(np.mean(returns))
+        record = {
+            "online_steps": self.online_steps,
+            "return": mean_return,
+            "return_std": float(np.std(returns)),
+            "normalized_score": float(normalized_score(self.env_id, mean_return)),
+        }
+        self.records.append(record)
+        self.logger.record("eval/mean_reward", mean_return)
+        self.logger.record("eval/normalized_score", record["normalized_score"])
+        self.logger.record("eval/time_s", time.perf_counter() - start)
+        return record
+
+    def _on_training_start(self) -> None:
+        self.evaluate()
+
+    def _on_step(self) -> bool:
+        if (self.num_timesteps // self.steps_per_call) % self.eval_freq == 0 and self.records[-1][
+            "online_steps"
+        ] != self.online_steps:
+            self.evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.records[-1]["online_steps"] != self.online_steps:
+            self.evaluate()

@@ -1,0 +1,166 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_hip3.baselines import MBPO, MOPO, LinearScalarizationPool
+from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+
+SMALL_ENSEMBLE = {"n_models": 3, "n_elites": 2, "hidden_sizes": (32, 32), "device": "cpu"}
+
+
+class PointMassEnv(gym.Env):
+    """x' = x + 0.25 a, reward -x'^2, 25 steps from x ~ U(-2, 2): the best policy drives x to 0 and stays there."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.t = float(self.np_random.uniform(-2, 2)), 0
+        return np.array([self.x], dtype=np.float32), {}
+
+    def step(self, action):
+        self.x += 0.25 * float(np.clip(action[0], -1, 1))
+        self.t += 1
+        return np.array([self.x], dtype=np.float32), -(self.x**2), False, self.t >= 25, {}
+
+
+def never_terminates(obs, actions, next_obs):
+    return np.zeros(len(obs), dtype=bool)
+
+
+def mean_return(model, n_episodes=20) -> float:
+    env = PointMassEnv()
+    env.reset(seed=123)
+    return float(evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True, warn=False)[0])
+
+
+def point_mass_dataset(n: int, seed: int) -> dict[str, np.ndarray]:
+    env, rng = PointMassEnv(), np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = {key: [] for key in ("observations", "actions", "rewards", "next_observations")}
+    for _ in range(n):
+        action = rng.uniform(-1, 1, size=1).astype(np.float32)
+        next_obs, reward, _, truncated, _ = env.step(action)
+        for key, value in zip(rows, (obs, action, reward, next_obs)):
+            rows[key].append(value)
+        obs = env.reset()[0] if truncated else next_obs
+    return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
+
+
+def make_mbpo(**kwargs) -> MBPO:
+    defaults = {
+        "termination_fn": never_terminates,
+        "ensemble_kwargs": SMALL_ENSEMBLE,
+        "model_train_freq": 100,
+        "rollout_batch_size": 400,
+        "model_fit_kwargs": {"max_epochs": 10},
+        "learning_starts": 200,
+        "gradient_steps": 2,
+        "batch_size": 64,
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "seed": 0,
+        "device": "cpu",
+    }
+    return MBPO("MlpPolicy", DummyVecEnv([PointMassEnv]), **{**defaults, **kwargs})
+
+
+@pytest.mark.slow
+def test_mbpo_learns_and_round_trips(tmp_path):
+    model = make_mbpo()
+    before = mean_return(model)
+    model.learn(1500)
+    after = mean_return(model)
+    # The untrained policy scores about -75 here, one that drives x to 0 and holds it about -4.
+    assert after > before + 30 and after > -25
+    assert model.replay_buffer.model_buffer is not None and model.replay_buffer.model_buffer.size() > 0
+    model.save(tmp_path / "mbpo.zip")
+    loaded = MBPO.load(tmp_path / "mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu")
+    observations = np.linspace(-2, 2, 9, dtype=np.float32).reshape(-1, 1)
+    np.testing.assert_array_equal(
+        loaded.predict(observations, deterministic=True)[0], model.predict(observations, deterministic=True)[0]
+    )
+    actions = np.zeros_like(observations)
+    np.testing.assert_allclose(
+        loaded.ensemble.predict(observations, actions, deterministic=True)[0],
+        model.ensemble.predict(observations, actions, deterministic=True)[0],
+        rtol=1e-6,
+    )
+
+
+def test_mbpo_rollout_schedule():
+    model = make_mbpo(rollout_schedule=(1, 3, 1, 5))
+    callback = model._dyna_callback()
+    assert callback.rollout_length == 5
+    for steps, expected in ((0, 1), (1000, 1), (2000, 3), (3000, 5), (9000, 5)):
+        callback.num_timesteps = steps
+        assert callback.current_rollout_length() == expected
+
+
+@pytest.mark.slow
+def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
+    data = point_mass_dataset(2000, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=40)
+    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=10, seed=0)
+    mopo = MOPO("MlpPolicy", model_env, penalty_coef=0.5, learning_starts=200, batch_size=64, seed=0, device="cpu")
+    before = mean_return(mopo)
+    mopo.learn(12_000)
+    # The penalty is MOPO's: the model env's reward is r_hat - lambda u.
+    assert model_env.reward_fn.penalty_coef == 0.5
+    after = mean_return(mopo)
+    assert after > before + 10
+
+    mopo.save(tmp_path / "mopo.zip")
+    loaded = MOPO.load(tmp_path / "mopo.zip", device="cpu")
+    observations = np.linspace(-2, 2, 9, dtype=np.float32).reshape(-1, 1)
+    np.testing.assert_array_equal(
+        loaded.predict(observations, deterministic=True)[0], mopo.predict(observations, deterministic=True)[0]
+    )
+
+    fine_tuned = MBPO.from_offline(
+        mopo,
+        DummyVecEnv([PointMassEnv]),
+        ensemble,
+        termination_fn=never_terminates,
+        model_train_freq=100,
+        rollout_batch_size=400,
+        model_fit_kwargs={"max_epochs": 5},
+        learning_starts=0,
+        gradient_steps=1,
+        batch_size=64,
+        seed=0,
+        device="cpu",
+    )
+    # MOPO + MBPO starts from the offline policy exactly.
+    np.testing.assert_array_equal(
+        fine_tuned.predict(observations, deterministic=True)[0], mopo.predict(observations, deterministic=True)[0]
+    )
+    fine_tuned.learn(300)
+    assert mean_return(fine_tuned) > before + 10
+
+
+def test_mopo_needs_a_model_env():
+    with pytest.raises(TypeError, match="ModelEnvVecEnv"):
+        MOPO("MlpPolicy", DummyVecEnv([PointMassEnv]))
+
+
+def test_linear_scalarization_pool(tmp_path):
+    dataset = as_offline_dataset(hopper_random_transitions(1500, seed=1))
+    kwargs = {key: value for key, value in TINY_HIP3.items() if key != "n_reference_vectors"}
+    pool = LinearScalarizationPool("Hopper-v4", penalties=(0.0, 2.0), run_dir=str(tmp_path / "run"), **kwargs)
+    pool.learn_offline(dataset)
+    assert len(pool.pool) == 4 and all(isinstance(entry.load_model("cpu", SAC), SAC) for entry in pool.pool)
+    assert not any(hasattr(entry.load_model("cpu", SAC), "reference_vector") for entry in pool.pool)
+    pool.finetune("Hopper-v4", total_timesteps=150)
+    pool.save(tmp_path / "ls.zip")
+    loaded = LinearScalarizationPool.load(tmp_path / "ls.zip", device="cpu")
+    assert loaded.penalties == (0.0, 2.0)
+    observations = dataset.observations[:10]
+    np.testing.assert_array_equal(loaded.predict(observations)[0], pool.predict(observations)[0])

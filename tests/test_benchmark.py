@@ -1,0 +1,70 @@
+import glob
+import os
+
+import pandas as pd
+import pytest
+
+from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, main, plan, run_benchmark
+
+CELL = [("Hopper-v4", "random")]
+
+
+def done_stamps(root):
+    return {path: os.stat(path).st_mtime_ns for path in glob.glob(os.path.join(root, "jobs", "*", "done.json"))}
+
+
+@pytest.mark.slow
+def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
+    out = str(tmp_path)
+    methods = ("hip3", "sac", "mopo_mbpo")
+    runs = run_benchmark("smoke", out, cells=CELL, seeds=(0,), methods=methods, jobs=2, progress_bar=False)
+    root = os.path.join(out, "smoke")
+
+    assert set(RUN_COLUMNS) <= set(pd.read_csv(os.path.join(root, "runs.csv")).columns)
+    final = runs.sort_values("online_steps").groupby(["method", "task"]).tail(1)
+    assert sorted(map(tuple, final[["method", "task"]].to_numpy())) == [
+        (m, t) for m in sorted(methods) for t in ("novel", "same")
+    ]
+    # Every method had the same online budget, HiP3's top-K rollouts included.
+    assert (final["online_steps"] == 300).all()
+    # Offline artifacts exist once per (dataset, seed) and serve both tasks: one ensemble, one HiP3 pool, one MOPO.
+    artifacts = os.path.join(root, "artifacts", "hopper-random", "seed0")
+    assert glob.glob(os.path.join(root, "artifacts", "*", "*", "ensemble.pt")) == [os.path.join(artifacts, "ensemble.pt")]
+    assert len(glob.glob(os.path.join(artifacts, "hip3-*", "pool.zip"))) == 1
+    assert len(glob.glob(os.path.join(artifacts, "mopo_mbpo-*", "mopo.zip"))) == 1
+    assert len(glob.glob(os.path.join(root, "jobs", "offline-*"))) == 2
+    report = open(os.path.join(root, "REPORT.md")).read()
+    assert "| Hopper-v4 | random | same |" in report and "**" in report and "online env steps" in report
+    assert sorted(os.listdir(os.path.join(root, "curves"))) == ["hopper-random-novel.png", "hopper-random-same.png"]
+
+    # A second run finds everything done and reruns nothing.
+    stamps = done_stamps(root)
+    again = run_benchmark("smoke", out, cells=CELL, seeds=(0,), methods=methods, jobs=2, progress_bar=False)
+    assert done_stamps(root) == stamps
+    pd.testing.assert_frame_equal(again.reset_index(drop=True), runs.reset_index(drop=True))
+
+    # An unfinished job is the only one that runs again.
+    unfinished = os.path.join(root, "jobs", "online-sac-hopper-random-novel-seed0", "done.json")
+    os.remove(unfinished)
+    run_benchmark("smoke", out, cells=CELL, seeds=(0,), methods=methods, jobs=2, progress_bar=False)
+    after = done_stamps(root)
+    assert {path for path in after if after[path] != stamps.get(path)} == {unfinished}
+
+
+def test_ablation_variants_share_the_offline_pool(tmp_path):
+    layout = Layout(str(tmp_path), None)
+    stages = plan("smoke", CELL, ("same",), (0,), ("hip3",), "bandit", layout)
+    offline = [job for job in stages[-2] if job.kind == "offline"]
+    online = stages[-1]
+    # Five bandits, one pool: the bandit only changes the online stage.
+    assert len(online) == 5 and len(offline) == 1
+    refvec = plan("smoke", CELL, ("same",), (0,), ("hip3",), "refvec", layout)
+    assert len([job for job in refvec[-2] if job.kind == "offline"]) == 3
+    assert Job("online", "hip3", "Hopper-v4", "random", 0, "same").name == "online-hip3-hopper-random-same-seed0"
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="Unknown methods"):
+        run_benchmark("smoke", "unused", methods=("dreamer",))
+    with pytest.raises(SystemExit):
+        main(["--only", "ant-random"])
