@@ -3,6 +3,7 @@ import zipfile
 
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 
@@ -189,3 +190,12 @@ def test_bad_inputs(tmp_path, offline_hip3):
         offline_hip3.finetune("NoSuchEnv-v0", total_timesteps=100)
     with pytest.raises(ValueError, match="do not match"):
         offline_hip3.finetune("HalfCheetah-v4", total_timesteps=100)
+
+
+def test_pool_metrics_are_logged_under_morl_baselines_keys(offline_hip3):
+    metrics = offline_hip3.pool.metrics(reference_point=offline_hip3.pool.objectives.min(axis=0) - 1.0)
+    assert metrics["cardinality"] == len(offline_hip3.pool.non_dominated())
+    assert metrics["hypervolume"] > 0
+    logged = pd.read_csv(os.path.join(offline_hip3.run_dir, "offline", "progress.csv"))
+    assert {"eval/hypervolume", "eval/eum", "eval/cardinality"} <= set(logged.columns)
+    assert logged["eval/cardinality"].iloc[-1] == metrics["cardinality"]

@@ -193,7 +193,20 @@ class HiP3:
         records = self._run_jobs(jobs, progress_bar)
         self.pool = self._select_offline_policies(records)
         self.pool.save(os.path.join(self.run_dir, "pool.zip"))
+        self._log_pool_metrics()
         return self
+
+    def _log_pool_metrics(self) -> None:
+        """The pool's hypervolume, EUM and cardinality under MORL-Baselines' keys, in ``<run_dir>/offline``."""
+        assert self.pool is not None
+        logger = configure(
+            os.path.join(self.run_dir, "offline"), ["stdout", *self.log_formats] if self.verbose else list(self.log_formats)
+        )
+        for key, value in self.pool.metrics().items():
+            logger.record(f"eval/{key}", value)
+        logger.record("eval/pool_size", len(self.pool))
+        logger.dump(0)
+        logger.close()
 
     def _check_dataset(self, dataset: OfflineDataset | str | os.PathLike) -> OfflineDataset:
         if not isinstance(dataset, OfflineDataset):

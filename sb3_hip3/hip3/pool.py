@@ -19,7 +19,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_hip3.common.pareto import non_dominated_mask, top_k
+from sb3_hip3.common.pareto import cardinality, expected_utility, hypervolume_2d, non_dominated_mask, top_k
 from sb3_hip3.mosaic import MOSAIC
 
 MANIFEST = "manifest.json"
@@ -129,6 +129,22 @@ class ParetoPool:
     def non_dominated(self) -> list[int]:
         """Indices of the entries no other entry dominates (ties: identical objectives are all kept)."""
         return np.flatnonzero(non_dominated_mask(self.objectives)).tolist()
+
+    def metrics(self, reference_point: Sequence[float] | None = None) -> dict[str, float]:
+        """
+        MORL-Baselines' pool metrics on ``objectives``: ``hypervolume`` (2-D, above ``reference_point``), ``eum``
+        (expected utility over 100 evenly spaced weights) and ``cardinality`` (non-dominated policies).
+
+        :param reference_point: lower-left corner of the hypervolume; default: the pool's nadir (the per-objective
+            minimum), so the hypervolume measures how far the pool spreads beyond its own worst values.
+        """
+        objectives = self.objectives
+        reference = objectives.min(axis=0) if reference_point is None else np.asarray(reference_point, dtype=np.float64)
+        return {
+            "hypervolume": hypervolume_2d(objectives, reference),
+            "eum": expected_utility(objectives),
+            "cardinality": float(cardinality(objectives)),
+        }
 
     def top_k(self, k: int) -> "ParetoPool":
         """
