@@ -49,8 +49,11 @@ from sb3_hip3.data import DATASET_KINDS, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
+from sb3_hip3.peers import ensure_d3rlpy_venv, run_d3rlpy
 
-METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool")
+METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool", "d3rlpy_calql", "d3rlpy_iql")
+#: External peers, run in their own virtual environment (sb3_hip3.peers); they need no world model.
+PEER_METHODS = ("d3rlpy_calql", "d3rlpy_iql")
 DEFAULT_METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo")
 #: The datasets x envs tracked first (PROTOCOL.md).
 TRACKED_CELLS = (
@@ -240,6 +243,21 @@ def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]
         hip3.learn_offline(load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id))
         hip3.finetune(task_env, settings["n_timesteps"], log_dir=log_dir)
         return hip3.evaluations
+    if job.method in PEER_METHODS:
+        return run_d3rlpy(
+            job.method.removeprefix("d3rlpy_"),
+            layout.dataset_path(job.env_id, job.dataset),
+            job.env_id,
+            task_env,
+            offline_steps=budget(settings)["offline_updates"],
+            online_steps=settings["n_timesteps"],
+            eval_freq=settings["eval_freq"],
+            n_eval_episodes=settings["n_eval_episodes"],
+            seed=job.seed,
+            out_csv=os.path.join(layout.job_dir(job), "evaluations.csv"),
+            updates_per_step=settings["gradient_steps"],
+            hidden_sizes=settings["policy_kwargs"]["net_arch"],
+        )
     env = Monitor(gym.make(task_env))
     sac_kwargs = {**_sac_kwargs(settings, job.seed), "gradient_steps": settings["gradient_steps"]}
     warmup = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
@@ -328,7 +346,7 @@ def plan(
         if not os.path.exists(layout.dataset_path(env_id, kind)):
             datasets.append(Job("dataset", "", env_id, kind, 0))
         for seed in seeds:
-            needs_model = any(method != "sac" and method != "mbpo" for method, _, _ in variants)
+            needs_model = any(method not in ("sac", "mbpo", *PEER_METHODS) for method, _, _ in variants)
             if needs_model:
                 ensembles.append(Job("ensemble", "", env_id, kind, seed))
             offline_keys = set()
@@ -371,6 +389,9 @@ def run_benchmark(
         raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
     layout = Layout(root, data_dir)
+    if any(method in PEER_METHODS for method in methods):
+        # Built once here (minutes, a download), not inside the first peer job.
+        ensure_d3rlpy_venv()
     stages = plan(preset, cells, tasks, seeds, methods, ablation, layout)
     todo = [[job for job in stage if not os.path.exists(os.path.join(layout.job_dir(job), "done.json"))] for stage in stages]
     bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)

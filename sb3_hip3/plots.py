@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import non_dominated_mask
-from sb3_hip3.data.dataset import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -118,6 +118,10 @@ def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
     assert after > before + 10
 
     mopo.save(tmp_path / "mopo.zip")
+    other_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=2)
+    # Loading with an env gives that env the saved lambda, not the constructor's default.
+    assert MOPO.load(tmp_path / "mopo.zip", env=other_env, device="cpu").penalty_coef == 0.5
+    assert other_env.reward_fn.penalty_coef == 0.5
     loaded = MOPO.load(tmp_path / "mopo.zip", device="cpu")
     observations = np.linspace(-2, 2, 9, dtype=np.float32).reshape(-1, 1)
     np.testing.assert_array_equal(
@@ -144,6 +148,13 @@ def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
     )
     fine_tuned.learn(300)
     assert mean_return(fine_tuned) > before + 10
+    # A given ensemble's architecture travels with the zip.
+    fine_tuned.save(tmp_path / "mopo_mbpo.zip")
+    reloaded = MBPO.load(tmp_path / "mopo_mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu")
+    assert reloaded.ensemble.hidden_sizes == (32, 32)
+    np.testing.assert_array_equal(
+        reloaded.predict(observations, deterministic=True)[0], fine_tuned.predict(observations, deterministic=True)[0]
+    )
 
 
 def test_mopo_needs_a_model_env():

@@ -5,9 +5,11 @@ import gymnasium as gym
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 
 from sb3_hip3.common.pareto import non_dominated_mask
+from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -138,11 +140,16 @@ def test_finetune_budget_counts_the_top_k_rollouts(offline_hip3, tmp_path):
     assert CountingWrapper.steps == 250
     steps = [record["online_steps"] for record in offline_hip3.evaluations]
     assert steps[0] == offline_hip3.topk_steps and steps[-1] == 250
+    # In between, the evaluation grid is the budget's (multiples of eval_freq), whatever the top-K rollouts used.
+    assert all(step % 100 == 0 for step in steps[1:-1]) and len(steps) >= 3
     probabilities = offline_hip3.bandit_probabilities
     assert probabilities.shape == (250 - offline_hip3.topk_steps, 2)
     np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, rtol=1e-6)
-    # The pool's snapshots are untouched by fine-tuning: the online arms are copies.
+    # The pool's snapshots and the offline model are untouched by fine-tuning: the online stage works on copies.
     assert len(offline_hip3.arm_models) == 2
+    saved = ProbabilisticEnsemble.load(os.path.join(offline_hip3.run_dir, "model", "ensemble.pt"))
+    for before, after in zip(saved.network.parameters(), offline_hip3.ensemble.network.parameters()):
+        assert torch.equal(before, after)
 
 
 def test_save_load_acts_identically(offline_hip3, tmp_path, hopper_dataset):

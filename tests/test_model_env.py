@@ -147,6 +147,8 @@ def test_diverging_model_terminates_without_nan(fitted_ensemble, start_states, m
     assert np.isfinite(new_obs).all() and np.isfinite(rewards).all()
     np.testing.assert_array_equal(infos[0]["terminal_observation"], obs[0])
     assert infos[0]["TimeLimit.truncated"] is False and rewards[0] == 0.0
+    # A diverged step is maximally uncertain: u_hat = exp(-u / kappa) = 0, no pessimism reward for diverging.
+    assert infos[0]["uncertainty"] == np.finfo(np.float32).max and np.exp(-infos[0]["uncertainty"] / 1.5) == 0.0
 
 
 def test_sb3_sac_learns_the_model_reward(fitted_ensemble, start_states):

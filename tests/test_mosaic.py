@@ -113,7 +113,7 @@ def test_mgda_direction_does_not_decrease_any_objective():
     # A fixed batch with fixed policy noise: the objectives are deterministic functions of the actor's weights.
     th.manual_seed(1)
     actions, log_prob = model.actor.action_log_prob(observations)
-    (f_r, f_u), j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
+    (f_r, f_u), _, j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
     _, psi_gradient = model._alignment_and_gradient(j_norm, reference)
     g_r, g_u = (th.cat([g.reshape(-1) for g in th.autograd.grad(f, parameters, retain_graph=True)]) for f in (f_r, f_u))
     gradients = th.stack([g_r, g_u]).double()

@@ -76,7 +76,8 @@ class MBPO(SAC):
         )
         self.env_id = env_id
         self.termination_fn = termination_fn
-        self.ensemble_kwargs = dict(ensemble_kwargs or {})
+        # A given ensemble defines the architecture that load() must rebuild before restoring the weights.
+        self.ensemble_kwargs = ensemble._constructor_kwargs() if ensemble is not None else dict(ensemble_kwargs or {})
         self.model_train_freq = model_train_freq
         self.rollout_length = rollout_length
         self.rollout_schedule = rollout_schedule

@@ -38,10 +38,21 @@ class MOPO(SAC):
     """
 
     def __init__(self, policy: str | type, env: ModelEnvVecEnv | None, penalty_coef: float = 1.0, **kwargs: Any) -> None:
-        # env is None only when SB3's load() rebuilds the model, which attaches the env afterwards.
-        if env is not None:
-            if not isinstance(env, ModelEnvVecEnv):
-                raise TypeError(f"MOPO learns in a ModelEnvVecEnv, got {type(env).__name__}")
-            env.reward_fn = UncertaintyPenalty(penalty_coef)
+        # env is None only when SB3's load() rebuilds the model; _setup_model attaches the penalty then.
+        if env is not None and not isinstance(env, ModelEnvVecEnv):
+            raise TypeError(f"MOPO learns in a ModelEnvVecEnv, got {type(env).__name__}")
         self.penalty_coef = penalty_coef
         super().__init__(policy, env, **kwargs)  # type: ignore[arg-type]
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._attach_penalty()
+
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        self._attach_penalty()
+
+    def _attach_penalty(self) -> None:
+        """Make the model env's reward ``r_hat - penalty_coef * u`` (also after ``load``, with the saved lambda)."""
+        if isinstance(self.env, ModelEnvVecEnv):
+            self.env.reward_fn = UncertaintyPenalty(self.penalty_coef)

@@ -81,9 +81,9 @@ class EvaluationCallback(BaseCallback):
         self.evaluate()
 
     def _on_step(self) -> bool:
-        if (self.num_timesteps // self.steps_per_call) % self.eval_freq == 0 and self.records[-1][
-            "online_steps"
-        ] != self.online_steps:
+        # On the grid of online steps, not of this learner's steps: runs whose budget starts later (HiP3's top-K
+        # rollouts) are evaluated at the same points as the others.
+        if self.online_steps % self.eval_freq == 0 and self.records[-1]["online_steps"] != self.online_steps:
             self.evaluate()
         return True
 

@@ -2,15 +2,15 @@
 
 import json
 import os
-import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+
+from sb3_hip3.common.io import atomic_path
 
 #: The arrays every dataset holds, in D4RL's names; ``metadata`` is stored beside them.
 DATASET_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -21,28 +21,6 @@ _NDIM = {"observations": 2, "actions": 2, "rewards": 1, "next_observations": 2, 
 
 # Actions stored as float32 after an affine unscaling may overshoot the Box bounds by a few ulps.
 _ACTION_BOUND_TOLERANCE = 1e-5
-
-
-@contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
-    """
-    Give a temporary path next to ``path`` to write to; it replaces ``path`` only if the block succeeds.
-
-    Readers therefore see either the old file or the complete new one, never a partial write.
-
-    :param path: the final destination; missing parent folders are created.
-    :param suffix: ending of the temporary name (writers such as SB3's ``save`` add their own ending when there is none).
-    """
-    final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=suffix, dir=final.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        os.replace(tmp, final)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _json_default(value: Any) -> Any:

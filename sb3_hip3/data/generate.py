@@ -32,8 +32,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from sb3_hip3.common.families import env_family
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score, raw_return
-from sb3_hip3.data.dataset import DATASET_KEYS, OfflineDataset, atomic_path
+from sb3_hip3.data.dataset import DATASET_KEYS, OfflineDataset
 from sb3_hip3.data.loaders import make_env
 
 #: The dataset kinds of D4RL's MuJoCo benchmark that :func:`make_dataset` generates.

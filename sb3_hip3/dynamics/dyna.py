@@ -36,9 +36,12 @@ class ModelReplayBuffer:
     :param obs_dim: observation size.
     :param action_dim: action size.
     :param device: where sampled tensors go.
+    :param seed: seed of the sampling.
     """
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, device: th.device | str = "auto") -> None:
+    def __init__(
+        self, capacity: int, obs_dim: int, action_dim: int, device: th.device | str = "auto", seed: int | None = None
+    ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be positive, got {capacity}")
         self.capacity = capacity
@@ -50,6 +53,7 @@ class ModelReplayBuffer:
         self.dones = np.zeros(capacity, dtype=np.float32)
         self.pos = 0
         self.full = False
+        self.rng = np.random.default_rng(seed)
 
     def size(self) -> int:
         return self.capacity if self.full else self.pos
@@ -77,8 +81,8 @@ class ModelReplayBuffer:
         self.full = self.full or self.pos + n >= self.capacity
         self.pos = int((self.pos + n) % self.capacity)
 
-    def sample(self, batch_size: int, rng: np.random.Generator | None = None) -> ReplayBufferSamples:
-        indices = (rng or np.random.default_rng()).integers(self.size(), size=batch_size)
+    def sample(self, batch_size: int) -> ReplayBufferSamples:
+        indices = self.rng.integers(self.size(), size=batch_size)
         to_torch = lambda array: th.as_tensor(array, device=self.device)  # noqa: E731
         return ReplayBufferSamples(
             to_torch(self.observations[indices]),
@@ -213,7 +217,6 @@ class DynaCallback(BaseCallback):
         self.train_model = train_model
         self.fit_kwargs = dict(fit_kwargs or {})
         self.min_real_transitions = min_real_transitions
-        self.rng = np.random.default_rng(seed)
         self.seed = seed
         rollouts_per_epoch = max(1, epoch_length // model_train_freq)
         self.model_buffer_capacity = rollout_batch_size * rollout_length * model_retain_epochs * rollouts_per_epoch
@@ -233,7 +236,7 @@ class DynaCallback(BaseCallback):
         if not isinstance(buffer, MixedReplayBuffer):
             raise TypeError(f"DynaCallback needs a learner whose replay buffer is a MixedReplayBuffer, got {type(buffer)}")
         self.model_buffer = ModelReplayBuffer(
-            self.model_buffer_capacity, self.ensemble.obs_dim, self.ensemble.action_dim, device=self.model.device
+            self.model_buffer_capacity, self.ensemble.obs_dim, self.ensemble.action_dim, self.model.device, self.seed
         )
         buffer.model_buffer = self.model_buffer
         self.model_env = ModelEnvVecEnv(

@@ -7,10 +7,11 @@ over a leading member dimension). Training is maximum likelihood on bootstrapped
 split for early stopping; the ``n_elites`` members with the lowest holdout error are the ones used for prediction.
 """
 
+import io
 import itertools
+import json
 import os
 import pickle
-import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any, BinaryIO
 
@@ -21,6 +22,8 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_device
 from torch import nn
 from tqdm.auto import tqdm
+
+from sb3_hip3.common.io import atomic_path
 
 #: MBPO's per-layer L2 weight decay for its four 200-unit hidden layers and the output layer.
 MBPO_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
@@ -527,21 +530,15 @@ class ProbabilisticEnsemble:
             "elites": self.elites,
             "holdout_mse": th.as_tensor(self.holdout_mse),
             "generator": self.generator.get_state(),
+            "generator_device": self.device.type,
+            # Splits and bootstraps of later fits continue the saved stream instead of repeating the first fit's.
+            "rng_state": json.dumps(self.rng.bit_generator.state),
         }
         if not isinstance(path, (str, os.PathLike)):
             th.save(state, path)
             return
-        path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp_path = tempfile.mkstemp(dir=directory, prefix=".ensemble-", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as file:
-                th.save(state, file)
-            os.replace(tmp_path, path)
-        except BaseException:
-            os.unlink(tmp_path)
-            raise
+        with atomic_path(path) as tmp:
+            th.save(state, tmp)
 
     @classmethod
     def load(cls, path: str | os.PathLike | BinaryIO, device: th.device | str = "auto") -> "ProbabilisticEnsemble":
@@ -574,7 +571,17 @@ class ProbabilisticEnsemble:
         ensemble.normalizer_fitted = bool(state["normalizer_fitted"])
         ensemble.elites = state["elites"].to(ensemble.device)
         ensemble.holdout_mse = state["holdout_mse"].numpy()
-        if ensemble.device.type == "cpu":
-            ensemble.generator.set_state(state["generator"])
+        if ensemble.device.type == state.get("generator_device", "cpu"):
+            ensemble.generator.set_state(state["generator"].to("cpu"))
+        if "rng_state" in state:
+            ensemble.rng.bit_generator.state = json.loads(state["rng_state"])
         ensemble.network.eval()
         return ensemble
+
+
+def copy_ensemble(ensemble: ProbabilisticEnsemble) -> ProbabilisticEnsemble:
+    """An independent copy (weights, optimizer, normalizer, elites and random streams), by a save/load round trip."""
+    buffer = io.BytesIO()
+    ensemble.save(buffer)
+    buffer.seek(0)
+    return ProbabilisticEnsemble.load(buffer, device=ensemble.device)

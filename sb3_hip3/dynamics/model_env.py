@@ -46,8 +46,9 @@ class ModelEnvVecEnv(VecEnv):
     ``last_transition`` holds the arrays of the last step (next observations before the auto-reset included), which
     is how the Dyna engine reads 50,000 rollouts without going through 50,000 info dicts.
 
-    A prediction that is not finite (a model that diverged) ends that sub-env as terminated with reward 0 and the
-    previous observation as terminal observation, so no NaN ever reaches a replay buffer.
+    A prediction that is not finite (a model that diverged) ends that sub-env as terminated with reward 0, the
+    largest float32 as uncertainty and the previous observation as terminal observation, so no NaN ever reaches a
+    replay buffer.
 
     :param ensemble: the fitted world model.
     :param start_states: array of shape (N, obs_dim) of states to start from, or a ``sampler(n, rng)`` callable
@@ -168,7 +169,8 @@ class ModelEnvVecEnv(VecEnv):
         if diverged.any():
             next_obs[diverged] = obs[diverged]
             rewards[diverged] = 0.0
-            uncertainty[diverged] = np.nan_to_num(uncertainty[diverged], nan=0.0, posinf=np.finfo(np.float32).max)
+            # Maximal uncertainty: u_hat = exp(-u / kappa) = 0, a diverged model earns no pessimism reward.
+            uncertainty[diverged] = np.finfo(np.float32).max
         terminated = diverged.copy()
         if self.termination_fn is not None:
             terminated |= np.asarray(self.termination_fn(obs, actions, next_obs), dtype=bool)
@@ -200,8 +202,9 @@ class ModelEnvVecEnv(VecEnv):
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **kwargs: Any) -> list[Any]:
-        method = getattr(self, method_name)
-        return [method(*method_args, **kwargs) for _ in self._get_indices(indices)]
+        # One model serves every sub-env: call the method once and report its result for each index.
+        result = getattr(self, method_name)(*method_args, **kwargs)
+        return [result for _ in self._get_indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]

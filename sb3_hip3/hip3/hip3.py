@@ -26,15 +26,15 @@ from tqdm.auto import tqdm
 from sb3_hip3.common.bandits import BaseBandit, make_bandit
 from sb3_hip3.common.evaluation import EvaluationCallback
 from sb3_hip3.common.families import env_family
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
-from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
+from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
 from sb3_hip3.hip3.finetune import BanditCallback, HierarchicalSAC
 from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
 from sb3_hip3.mosaic import MOSAIC
-from sb3_hip3.mosaic.mosaic import DEFAULT_CONSTRAINT_THRESHOLD
 
 #: Table 6(a) offline model-rollout length per env family.
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
@@ -91,7 +91,7 @@ class HiP3:
         offline_rollout_length: int | None = None,
         offline_rollout_batch_size: int = 50,
         kappa: float = 1.5,
-        constraint_threshold: float = DEFAULT_CONSTRAINT_THRESHOLD,
+        constraint_threshold: float | None = None,
         n_model_eval_rollouts: int = 10,
         model_eval_horizon: int = 100,
         policy_kwargs: dict[str, Any] | None = None,
@@ -154,7 +154,7 @@ class HiP3:
         self.gradient_steps, self.ent_coef = gradient_steps, ent_coef
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self.run_dir = run_dir or tempfile.mkdtemp(prefix="hip3-")
-        self.n_jobs = n_jobs or max(1, min(n_reference_vectors, os.cpu_count() or 1))
+        self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
         self.log_formats = tuple(log_formats)
         self.seed = seed
         self.device = device
@@ -175,6 +175,7 @@ class HiP3:
         self.evaluations: list[dict[str, float]] = []
         self.bandit_probabilities = np.zeros((0, 0))
         self.topk_steps = 0
+        self._tie_breaker = np.random.default_rng(seed)
 
     # ================================================================== offline: Algorithm 1, lines 3-13
 
@@ -195,6 +196,21 @@ class HiP3:
         self.pool.save(os.path.join(self.run_dir, "pool.zip"))
         self._log_pool_metrics()
         return self
+
+    def normalized_pool_objectives(self) -> np.ndarray:
+        """
+        The pool's (J_r, J_u) in MOSAIC's normalized objective space, where the reference vectors live.
+
+        The model-rollout sums over ``model_eval_horizon`` steps become per-step means, and r_hat is mapped with the
+        dataset's reward range as MOSAIC maps it: ``(J_r / h - min(0, r_min)) / (max(0, r_max) - min(0, r_min))``,
+        ``J_u / h``.
+
+        :return: (n, 2) array.
+        """
+        assert self.pool is not None and self.reward_bounds is not None
+        low, high = min(0.0, self.reward_bounds[0]), max(0.0, self.reward_bounds[1])
+        per_step = self.pool.objectives / self.model_eval_horizon
+        return np.stack([(per_step[:, 0] - low) / max(high - low, 1e-8), per_step[:, 1]], axis=1)
 
     def _log_pool_metrics(self) -> None:
         """The pool's hypervolume, EUM and cardinality under MORL-Baselines' keys, in ``<run_dir>/offline``."""
@@ -232,10 +248,8 @@ class HiP3:
         """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
         start_states_path = os.path.join(self.run_dir, "model", "start_states.npy")
         if not os.path.exists(start_states_path):
-            fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(start_states_path), suffix=".npy")
-            with os.fdopen(fd, "wb") as file:
+            with atomic_path(start_states_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.observations)
-            os.replace(tmp_path, start_states_path)
         mosaic_kwargs = {
             "kappa": self.kappa,
             "constraint_threshold": self.constraint_threshold,
@@ -285,7 +299,7 @@ class HiP3:
         """Record the job next to its files; a folder that holds another configuration's job is an error, not a reuse."""
         os.makedirs(job.job_dir, exist_ok=True)
         path = os.path.join(job.job_dir, "job.json")
-        description = json.loads(json.dumps(job_to_dict(job)))
+        description = job_to_dict(job)
         if os.path.exists(path):
             with open(path) as file:
                 if json.load(file) != description:
@@ -293,8 +307,8 @@ class HiP3:
                         f"{job.job_dir} holds a job with other settings; use another run_dir (nothing there was changed)"
                     )
             return
-        with open(path, "w") as file:
-            json.dump(description, file, indent=2)
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(description, indent=2))
 
     def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
         """Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, with a progress bar over blocks."""
@@ -370,9 +384,14 @@ class HiP3:
             raise ValueError(f"n_online_policies={self.n_online_policies} exceeds the pool's {len(self.pool)} policies")
         assert self.ensemble is not None
         venv = self._online_vec_env(env)
-        spec = venv.envs[0].spec
-        online_id = env if isinstance(env, str) else (spec.id if spec is not None else self.env_id)
-        eval_env = Monitor(gym.make(eval_env or online_id) if isinstance(eval_env, str) or eval_env is None else eval_env)
+        if eval_env is None:
+            # The online env's id with its kwargs (gym.make(id) alone would drop e.g. a gravity override); the
+            # base env's spec, since the user's own wrappers cannot always be rebuilt.
+            spec = venv.envs[0].unwrapped.spec
+            eval_env = gym.make(spec.id, **spec.kwargs) if spec is not None else gym.make(self.env_id)
+        eval_env = Monitor(gym.make(eval_env) if isinstance(eval_env, str) else eval_env)
+        # The Dyna loop retrains the model on this task's data: each fine-tuning starts from the offline model.
+        online_ensemble = copy_ensemble(self.ensemble)
 
         self.arm_models, self.topk_steps = self._select_online_policies(venv)  # line 15
         if self.topk_steps >= total_timesteps:
@@ -383,7 +402,7 @@ class HiP3:
         learner = self._make_learner(venv, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
         bandit_callback = BanditCallback(self.bandit)
         dyna_callback = DynaCallback(  # lines 18-21
-            self.ensemble,
+            online_ensemble,
             self.env_id,
             model_train_freq=self.model_train_freq,
             rollout_length=self.online_rollout_length,
@@ -433,7 +452,9 @@ class HiP3:
         else:
             scores = []
             for entry in self.pool:
-                score, used = self._short_rollouts(entry.load_model(self.device, self.pool_algorithm), venv)
+                # Not entry.load_model: caching all pool models would keep every one of them in memory.
+                model = self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device)
+                score, used = self._short_rollouts(model, venv)
                 scores.append(score)
                 steps += used
             chosen = [self.pool[int(i)] for i in np.argsort(-np.asarray(scores), kind="stable")[:k]]
@@ -485,7 +506,9 @@ class HiP3:
         """Each state's action from the policy the bandit rates highest there (argmax of its probabilities)."""
         assert self.bandit is not None
         observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
-        arms = np.atleast_2d(self.bandit.probabilities(observations)).argmax(axis=1)
+        probabilities = np.atleast_2d(self.bandit.probabilities(observations))
+        # Random tie-breaking, as the bandit's own select(): before any update all arms tie.
+        arms = (probabilities + 1e-12 * self._tie_breaker.random(probabilities.shape)).argmax(axis=1)
         actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
         for arm in np.unique(arms).tolist():
             rows = arms == arm
@@ -520,45 +543,37 @@ class HiP3:
 
         One zip, written atomically; the policies inside are SB3 zips.
         """
-        path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp_path = tempfile.mkstemp(dir=directory, prefix=".hip3-", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as file, zipfile.ZipFile(file, "w") as archive:
-                state = {
-                    "format": FORMAT,
-                    "config": self.config,
-                    "reward_bounds": self.reward_bounds,
-                    "n_arms": len(self.arm_models),
-                    "topk_steps": self.topk_steps,
-                    "bandit_class": None if self.bandit is None else self.bandit_name,
-                }
-                archive.writestr("hip3.json", json.dumps(state, indent=2, default=str))
-                if self.ensemble is not None:
-                    buffer = io.BytesIO()
-                    self.ensemble.save(buffer)
-                    archive.writestr("ensemble.pt", buffer.getvalue())
-                if self.pool is not None:
-                    with tempfile.TemporaryDirectory() as tmp_dir:
-                        pool_path = os.path.join(tmp_dir, "pool.zip")
-                        self.pool.save(pool_path)
-                        archive.write(pool_path, "pool.zip")
-                for i, model in enumerate(self.arm_models):
-                    buffer = io.BytesIO()
-                    model.save(buffer)
-                    archive.writestr(f"online/policy-{i}.zip", buffer.getvalue())
-                if self.bandit is not None:
-                    archive.writestr("online/bandit.pkl", pickle.dumps(self.bandit.state_dict()))
-                archive.writestr("online/evaluations.csv", pd.DataFrame(self.evaluations).to_csv(index=False))
+        with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as archive:
+            state = {
+                "format": FORMAT,
+                "config": self.config,
+                "reward_bounds": self.reward_bounds,
+                "n_arms": len(self.arm_models),
+                "topk_steps": self.topk_steps,
+                "bandit_class": None if self.bandit is None else self.bandit_name,
+            }
+            # JSON for people, pickle for load(): the config may hold classes (an activation in policy_kwargs).
+            archive.writestr("hip3.json", json.dumps(state, indent=2, default=repr))
+            archive.writestr("config.pkl", pickle.dumps(self.config))
+            if self.ensemble is not None:
                 buffer = io.BytesIO()
-                np.save(buffer, self.bandit_probabilities)
-                archive.writestr("online/bandit_probabilities.npy", buffer.getvalue())
-            os.replace(tmp_path, path)
-        except BaseException:
-            if os.path.exists(tmp_path):
-                os.unlink(tmp_path)
-            raise
+                self.ensemble.save(buffer)
+                archive.writestr("ensemble.pt", buffer.getvalue())
+            if self.pool is not None:
+                with tempfile.TemporaryDirectory() as tmp_dir:
+                    pool_path = os.path.join(tmp_dir, "pool.zip")
+                    self.pool.save(pool_path)
+                    archive.write(pool_path, "pool.zip")
+            for i, model in enumerate(self.arm_models):
+                buffer = io.BytesIO()
+                model.save(buffer)
+                archive.writestr(f"online/policy-{i}.zip", buffer.getvalue())
+            if self.bandit is not None:
+                archive.writestr("online/bandit.pkl", pickle.dumps(self.bandit.state_dict()))
+            archive.writestr("online/evaluations.csv", pd.DataFrame(self.evaluations).to_csv(index=False))
+            buffer = io.BytesIO()
+            np.save(buffer, self.bandit_probabilities)
+            archive.writestr("online/bandit_probabilities.npy", buffer.getvalue())
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str = "auto", run_dir: str | None = None) -> "HiP3":
@@ -575,7 +590,7 @@ class HiP3:
                 state = json.loads(archive.read("hip3.json"))
                 if state.get("format") != FORMAT:
                     raise ValueError(f"unknown format {state.get('format')!r}")
-                config = {**state["config"], "device": device, "run_dir": run_dir}
+                config = {**pickle.loads(archive.read("config.pkl")), "device": device, "run_dir": run_dir}
                 hip3 = cls(**config)
                 hip3.reward_bounds = None if state["reward_bounds"] is None else tuple(state["reward_bounds"])
                 hip3.topk_steps = state["topk_steps"]

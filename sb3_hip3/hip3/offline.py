@@ -5,14 +5,14 @@ A job trains one MOSAIC policy on the model env: ``n_global_blocks`` blocks of `
 (line 7), then ``n_local_blocks`` blocks toward v+ and ``n_local_blocks`` toward v- (lines 8-11), the same policy
 continuing throughout (warm start). After every neighbourhood block the policy is snapshotted into
 ``<job_dir>/snapshots/`` together with its (J_r, J_u) measured by model rollouts (line 12). After every block the
-job writes a checkpoint and ``progress.json``; a job started again resumes after its last finished block, and no
-finished snapshot is ever redone. The MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a
-resumed job refills it for ``learning_starts`` steps before training again.
+job writes a checkpoint and ``progress.json``, which names the checkpoint, so that one atomic write commits a block:
+a job started again resumes after its last finished block, and no finished block or snapshot is ever redone. The
+MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resumed job refills it for
+``learning_starts`` steps before training again.
 """
 
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -21,6 +21,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
@@ -30,7 +31,6 @@ from sb3_hip3.mosaic import MOSAIC
 MOSAIC_ONLY_ARGUMENTS = ("reference_vector", "constraint_threshold", "kappa", "uncertainty_key", "reward_bounds", "similarity")
 
 PROGRESS_FILE = "progress.json"
-CHECKPOINT_FILE = "checkpoint.zip"
 
 
 @dataclass
@@ -88,18 +88,9 @@ def read_progress(job_dir: str) -> dict[str, Any]:
         return json.load(file)
 
 
-def _write_json_atomically(path: str, content: Any) -> None:
-    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-    with os.fdopen(fd, "w") as file:
-        json.dump(content, file, indent=2)
-    os.replace(tmp_path, path)
-
-
 def _save_model_atomically(model: SAC, path: str) -> None:
-    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".zip")
-    os.close(fd)
-    model.save(tmp_path)
-    os.replace(tmp_path, path)
+    with atomic_path(path) as tmp:
+        model.save(tmp)
 
 
 def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
@@ -126,7 +117,6 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         seed=None if seed is None else seed + 1,
     )
     progress = read_progress(job.job_dir)
-    checkpoint = os.path.join(job.job_dir, CHECKPOINT_FILE)
     algorithm: type[SAC] = MOSAIC
     kwargs = {"reference_vector": job.reference_vector, **job.mosaic_kwargs}
     if job.penalty_coef is not None:
@@ -134,7 +124,7 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         env.reward_fn = UncertaintyPenalty(job.penalty_coef)
         kwargs = {key: value for key, value in job.mosaic_kwargs.items() if key not in MOSAIC_ONLY_ARGUMENTS}
     if progress["blocks_done"] > 0:
-        model = algorithm.load(checkpoint, env=env, device=job.device)
+        model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
         model.learning_starts = model.num_timesteps + job.mosaic_kwargs.get("learning_starts", 100)
     else:
@@ -146,16 +136,21 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         phase, j, vector = plan[block]
         if isinstance(model, MOSAIC):
             model.reference_vector = np.asarray(vector, dtype=np.float64)
-        model.learn(job.block_steps * job.rollout_batch_size, reset_num_timesteps=False)
+        # SB3 would dump its logs every few (here very short) model episodes: dump once per block instead.
+        steps = job.block_steps * job.rollout_batch_size
+        model.learn(steps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+        model.dump_logs()
         if phase != "global":
             name = f"ref{job.index}-{phase}-{j}"
-            path = os.path.join(job.job_dir, "snapshots", f"{name}.zip")
-            _save_model_atomically(model, path)
+            _save_model_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
+            # The same start states and model noise for every snapshot (common random numbers): differences in
+            # (J_r, J_u) come from the policies, not from the draw.
+            eval_env.seed(None if seed is None else seed + 1)
             objectives = model_rollout_objectives(model, eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
             progress["snapshots"].append(
                 {
                     "name": name,
-                    "path": path,
+                    "path": os.path.join("snapshots", f"{name}.zip"),
                     "objectives": objectives.tolist(),
                     "reference_vector": [float(x) for x in vector],
                     "step": int(model._n_updates),
@@ -163,12 +158,28 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
                     "index": job.index,
                 }
             )
-        _save_model_atomically(model, checkpoint)
+        # A checkpoint per block, named in progress.json: the one atomic write of progress.json commits the block,
+        # so an interruption anywhere leaves a consistent (checkpoint, progress) pair and no block is trained twice.
+        previous = progress.get("checkpoint")
+        progress["checkpoint"] = f"checkpoint-{block + 1}.zip"
+        _save_model_atomically(model, os.path.join(job.job_dir, progress["checkpoint"]))
         progress["blocks_done"] = block + 1
-        _write_json_atomically(os.path.join(job.job_dir, PROGRESS_FILE), progress)
-    return progress["snapshots"]
+        with atomic_path(os.path.join(job.job_dir, PROGRESS_FILE)) as tmp:
+            tmp.write_text(json.dumps(progress, indent=2))
+        if previous is not None:
+            os.remove(os.path.join(job.job_dir, previous))
+    return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
+
+
+#: Job fields that do not change what a job computes: a folder may move, or a job run on another device.
+_RUN_ONLY_FIELDS = ("job_dir", "ensemble_path", "start_states_path", "log_formats", "device", "n_threads")
 
 
 def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
-    """A JSON-able description of the job (written next to it, so a resumed run can check it is the same job)."""
-    return asdict(job)
+    """
+    The settings that decide a job's results, as plain JSON values (classes by their qualified name).
+
+    Written next to the job, so that a run resumed in the same folder can check that it is the same job.
+    """
+    description = {key: value for key, value in asdict(job).items() if key not in _RUN_ONLY_FIELDS}
+    return json.loads(json.dumps(description, default=lambda value: f"{value.__module__}.{value.__qualname__}"))

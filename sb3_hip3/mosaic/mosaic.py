@@ -28,6 +28,10 @@ DEFAULT_CONSTRAINT_THRESHOLD = float(np.cos(np.deg2rad(10.0)))
 
 SIMILARITIES = ("cosine", "kl")
 
+#: psi when none is given, per similarity scale: the +-10 degree cone for the cosine, P3's -1e-3 for its KL scale
+#: (which is <= 0, so a positive psi could never be met).
+DEFAULT_CONSTRAINT_THRESHOLDS = {"cosine": DEFAULT_CONSTRAINT_THRESHOLD, "kl": -1e-3}
+
 
 def alignment(objectives: th.Tensor, reference_vector: th.Tensor, similarity: str = "cosine") -> th.Tensor:
     """
@@ -94,15 +98,18 @@ class MOSAIC(SAC):
        ``J_r_norm = (J_r - lo) / (hi - lo)`` with ``lo = min(0, r_min) / (1 - gamma)``, ``hi = max(0, r_max) / (1 - gamma)``:
        the range of any discounted return of rewards in ``[r_min, r_max]`` that may stop (terminate) early.
        ``(r_min, r_max)`` is ``reward_bounds`` or, when that is None, the range of rewards seen in the replay buffer.
-    4. The actor step. Each objective enters as a soft (entropy-regularised) SAC objective in reward-range units,
-       ``F_r = Q_r / (max(0, r_max) - min(0, r_min)) - alpha log pi`` and ``F_u = Q_u - alpha log pi``, whose gradients
-       are those of ``J_r_norm`` and ``J_u_norm`` up to the common factor ``1 - gamma`` (and the entropy term).
+    4. The actor step, on ``G_r = mean Q_r / (max(0, r_max) - min(0, r_min))`` and ``G_u = mean Q_u`` (whose gradients
+       are those of ``J_r_norm`` and ``J_u_norm`` up to the common factor ``1 - gamma``) and SAC's entropy bonus
+       ``H = -alpha mean log pi``.
 
        - Correction stage (lines 12-16), while ``Psi < psi``: plain SAC on the objective that is behind
-         (``J_r / J_u < v1 / v2`` -> F_r, else F_u). One backward pass.
-       - Ascent stage (lines 17-19): MGDA on ``(F_r, F_u, Psi)``: two backward passes give the gradients of F_r and
-         F_u, grad Psi follows from them by the chain rule, Frank-Wolfe (Eq. 5) gives beta, and the actor follows
-         ``sum_k beta_k grad F_k``, a direction that increases all three to first order.
+         (``J_r / J_u < v1 / v2`` -> ascend G_r + H, else G_u + H). One backward pass.
+       - Ascent stage (lines 17-19): one backward pass each gives grad G_r and grad G_u (through actor and critics),
+         grad Psi follows from them by the chain rule (``a grad G_r + b grad G_u`` with ``(a, b) = dPsi/dJ``),
+         Frank-Wolfe (Eq. 5) gives beta, and the actor follows ``sum_k beta_k grad F_k + grad H``: the MGDA direction,
+         which increases J_r, J_u and Psi to first order, plus the entropy regulariser with weight one. A third,
+         actor-only backward pass gives grad H; folding H into the objectives instead would let MGDA's weights
+         scale (even flip) the entropy bonus.
     5. Polyak update of both target pairs.
 
     **About psi.** Table 6 gives ``psi = -0.999``. On the paper's cosine scale, and with both normalized objectives
@@ -116,7 +123,8 @@ class MOSAIC(SAC):
     :param policy: ``"MlpPolicy"`` or a :class:`MOSAICPolicy` subclass.
     :param env: a VecEnv (or env) whose step infos carry ``info[uncertainty_key]`` (``ModelEnvVecEnv`` does).
     :param reference_vector: v = (v1, v2) in the normalized objective space, both components positive.
-    :param constraint_threshold: psi, on the scale of ``similarity``.
+    :param constraint_threshold: psi, on the scale of ``similarity``; ``None``: cos(10 deg) for the cosine, -1e-3 for
+        the KL scale.
     :param kappa: temperature of ``u_hat = exp(-u / kappa)`` (P3 uses 1.5; u is in the model's output units).
     :param uncertainty_key: info key of the uncertainty u.
     :param reward_bounds: ``(r_min, r_max)`` of r_hat per step; ``None`` tracks the range seen in the replay buffer.
@@ -133,7 +141,7 @@ class MOSAIC(SAC):
         policy: str | type[MOSAICPolicy],
         env: GymEnv | str,
         reference_vector: Sequence[float] = (0.5, 0.5),
-        constraint_threshold: float = DEFAULT_CONSTRAINT_THRESHOLD,
+        constraint_threshold: float | None = None,
         kappa: float = 1.5,
         uncertainty_key: str = "uncertainty",
         reward_bounds: tuple[float, float] | None = None,
@@ -205,12 +213,15 @@ class MOSAIC(SAC):
             _init_setup_model=False,
         )
         self.reference_vector = reference
+        if constraint_threshold is None:
+            constraint_threshold = DEFAULT_CONSTRAINT_THRESHOLDS[similarity]
         self.constraint_threshold = float(constraint_threshold)
         self.kappa = float(kappa)
         self.uncertainty_key = uncertainty_key
         self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
         self.similarity = similarity
         self.tracked_reward_bounds = (0.0, 1.0)
+        self._has_tracked_bounds = False
         if _init_setup_model:
             self._setup_model()
 
@@ -232,8 +243,12 @@ class MOSAIC(SAC):
         if self.reward_bounds is not None:
             return self.reward_bounds[0], self.reward_bounds[1]
         # Kept on the model, not only in the buffer, so a loaded model normalizes as the saved one did.
-        if self.replay_buffer is not None and np.isfinite(self.replay_buffer.reward_min):
-            self.tracked_reward_bounds = (self.replay_buffer.reward_min, self.replay_buffer.reward_max)
+        buffer = self.replay_buffer
+        if buffer is not None and np.isfinite(buffer.reward_min) and buffer.reward_min < buffer.reward_max:
+            # Widen, never narrow: after a load the fresh buffer has seen fewer rewards than the saved model had.
+            low, high = self.tracked_reward_bounds if self._has_tracked_bounds else (np.inf, -np.inf)
+            self.tracked_reward_bounds = (min(low, buffer.reward_min), max(high, buffer.reward_max))
+            self._has_tracked_bounds = True
         return self.tracked_reward_bounds[0], self.tracked_reward_bounds[1]
 
     def reward_scale(self) -> float:
@@ -288,22 +303,24 @@ class MOSAIC(SAC):
 
     def _policy_objectives(
         self, observations: th.Tensor, actions_pi: th.Tensor, log_prob: th.Tensor, ent_coef: th.Tensor
-    ) -> tuple[list[th.Tensor], th.Tensor]:
+    ) -> tuple[list[th.Tensor], th.Tensor, th.Tensor]:
         """
-        The actor's two soft objectives and the normalized objective vector on a batch.
+        The actor's objectives on a batch: ``G_r = mean Q_r / reward_scale``, ``G_u = mean Q_u`` (the gradients of
+        J_r_norm and J_u_norm up to the common factor 1 - gamma), SAC's entropy bonus ``H = -alpha mean log pi``, and
+        the normalized objective vector.
 
         :param observations: batch of states (batch, obs_dim).
         :param actions_pi: reparameterised actions of the current policy on them.
         :param log_prob: their log-probabilities, shape (batch, 1).
         :param ent_coef: alpha.
-        :return: ``[F_r, F_u]`` (scalars, differentiable in the actor) and ``J_norm`` (2,), detached.
+        :return: ``[G_r, G_u]`` and ``H`` (scalars, differentiable in the actor) and ``J_norm`` (2,), detached.
         """
         q_r = th.min(th.cat(self.critic(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
         q_u = th.min(th.cat(self.critic_u(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
-        entropy_term = ent_coef * log_prob
-        soft_objectives = [(q_r / self.reward_scale() - entropy_term).mean(), (q_u - entropy_term).mean()]
+        objectives = [(q_r / self.reward_scale()).mean(), q_u.mean()]
+        entropy_bonus = -(ent_coef * log_prob).mean()
         j_norm = th.stack(self.normalize_objectives(q_r.mean(), q_u.mean())).detach()
-        return soft_objectives, j_norm
+        return objectives, entropy_bonus, j_norm
 
     def _alignment_and_gradient(self, j_norm: th.Tensor, reference: th.Tensor) -> tuple[float, np.ndarray]:
         """Psi(J, v) and dPsi/dJ (2,), the chain-rule factors that turn grad J into grad Psi."""
@@ -326,8 +343,8 @@ class MOSAIC(SAC):
             gradients.append([th.zeros_like(p) if g is None else g for p, g in zip(parameters, grads)])
         return gradients
 
-    def _actor_step(self, gradients: list[list[th.Tensor]], weights: np.ndarray) -> None:
-        """Ascend ``sum_k weights_k grad F_k`` with the actor's optimizer."""
+    def _actor_step(self, gradients: list[list[th.Tensor]], weights: Sequence[float]) -> None:
+        """Ascend ``sum_k weights_k gradients_k`` with the actor's optimizer."""
         parameters = [p for p in self.actor.parameters() if p.requires_grad]
         self.actor.optimizer.zero_grad()
         for i, parameter in enumerate(parameters):
@@ -345,6 +362,7 @@ class MOSAIC(SAC):
         reference = th.as_tensor(self.reference_vector, dtype=th.float32, device=self.device)
         logs: dict[str, list[float]] = {key: [] for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "J_r", "J_u")}
         logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
+        actor_objective: th.Tensor
 
         for gradient_step in range(gradient_steps):
             data: MultiObjectiveReplayBufferSamples = self.replay_buffer.sample(  # type: ignore[assignment]
@@ -355,7 +373,7 @@ class MOSAIC(SAC):
             actions_pi, log_prob = self.actor.action_log_prob(data.observations)
             log_prob = log_prob.reshape(-1, 1)
 
-            # Temperature (line 20; SAC does it first so the critics and actor see the updated alpha).
+            # Temperature (line 20; first, as in SAC: this step's losses use alpha from before its update).
             ent_coef, ent_coef_loss = self._entropy_coefficient_step(log_prob)
             logs["ent_coef"].append(ent_coef.item())
             if ent_coef_loss is not None:
@@ -369,7 +387,7 @@ class MOSAIC(SAC):
             logs["critic_u_loss"].append(self._critic_step(self.critic_u, self.critic_u_target, utilities, data, next_actions))
 
             # Objectives J = (J_r, J_u) on the batch, normalized, and the constraint Psi(J, v) with dPsi/dJ.
-            soft_objectives, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
+            (g_r, g_u), entropy_bonus, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
             psi, psi_gradient = self._alignment_and_gradient(j_norm, reference)
             objectives = j_norm.cpu().numpy().astype(np.float64)
 
@@ -377,18 +395,19 @@ class MOSAIC(SAC):
                 # Correction stage (lines 12-16): plain SAC on the objective that lags behind v.
                 stage, weights = CORRECTION, correction_weights(objectives, self.reference_vector)
                 beta = np.append(weights, 0.0)
-                lagging = int(np.argmax(weights))
-                self._actor_step(self._actor_gradients([soft_objectives[lagging]]), np.ones(1))
-                actor_loss = -soft_objectives[lagging]
+                actor_objective = (g_r if weights[0] == 1.0 else g_u) + entropy_bonus
+                self._actor_step(self._actor_gradients([actor_objective]), [1.0])
             else:
-                # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi), grad Psi by the chain rule.
+                # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi) with grad Psi by the chain rule, plus SAC's
+                # entropy bonus with weight one (it regularises the step; it is not one of the objectives).
                 stage = ASCENT
-                gradients = self._actor_gradients(soft_objectives)
-                flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients])
-                gram = (flat @ flat.T).double().cpu().numpy()
+                gradients = self._actor_gradients([g_r, g_u, entropy_bonus])
+                flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients[:2]]).double()
+                gram = (flat @ flat.T).cpu().numpy()
                 beta, weights = ascent_weights(gram, psi_gradient)
-                self._actor_step(gradients, weights)
-                actor_loss = -(float(weights[0]) * soft_objectives[0] + float(weights[1]) * soft_objectives[1])
+                self._actor_step(gradients, [weights[0], weights[1], 1.0])
+                actor_objective = float(weights[0]) * g_r + float(weights[1]) * g_u + entropy_bonus
+            actor_loss = -actor_objective
 
             for key, value in zip(("stage", "psi", "beta_r", "beta_u", "beta_psi"), (stage, psi, *beta)):
                 logs[key].append(float(value))
