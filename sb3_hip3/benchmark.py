@@ -192,8 +192,13 @@ def _hip3(job: Job, layout: Layout, preset: str) -> HiP3:
     shared_model = os.path.join(run_dir, "model", "ensemble.pt")
     if not os.path.exists(shared_model):
         shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), shared_model)
-    algorithm = LinearScalarizationPool if job.method == "ls_pool" else HiP3
-    return algorithm(job.env_id, run_dir=run_dir, n_jobs=1, seed=job.seed, device="cpu", verbose=0, **settings)
+    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": "cpu", "verbose": 0}
+    if job.method == "ls_pool":
+        # As many penalties as HiP3 has reference vectors in this preset: the same offline budget.
+        penalties = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"][: settings["n_reference_vectors"]]
+        settings.pop("n_reference_vectors")
+        return LinearScalarizationPool(job.env_id, penalties=penalties, **common, **settings)
+    return HiP3(job.env_id, **common, **settings)
 
 
 def run_dataset_job(job: Job, layout: Layout, preset: str) -> None:
@@ -222,7 +227,10 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
         return
     # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
     settings = preset_settings(job.env_id, preset)
-    horizon, penalty = MOPO_CONFIGS.get((env_family(job.env_id), job.dataset), (5, 1.0))
+    key = (env_family(job.env_id), job.dataset)
+    if key not in MOPO_CONFIGS:
+        raise ValueError(f"MOPO has no (horizon, penalty) for {key}: known are {sorted(MOPO_CONFIGS)}")
+    horizon, penalty = MOPO_CONFIGS[key]
     ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device="cpu")
     n_envs = settings["offline_rollout_batch_size"]
     model_env = ModelEnvVecEnv(
@@ -230,7 +238,8 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
     )
     mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **_sac_kwargs(settings, job.seed))
     mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
-    mopo.learn(budget(settings)["offline_updates"] * n_envs)
+    # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
+    mopo.learn(budget(settings)["offline_updates"] * n_envs, log_interval=max(1, 4_000 // horizon))
     _atomic_save(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
 
 

@@ -1,19 +1,23 @@
 """
-Train HiP3, MOSAIC or SAC from the command line, rl-zoo style.
+Train HiP3, MOSAIC, SAC or a baseline (MBPO, MOPO + MBPO, the linear-scalarization pool) from the command line, rl-zoo
+style.
 
     python -m sb3_hip3.train --algo hip3 --env Hopper-v4 --dataset random --online-env HopperNovel-v4 --preset smoke
 
 Each run gets its own folder ``<log-folder>/<algo>/<env>_<n>/`` holding ``config.yml`` (the hyper-parameters used),
-the models (``pool.zip``, ``hip3.zip`` and ``policies/*.zip`` for HiP3; ``<algo>.zip`` otherwise), ``evaluations.csv``
-(``online_steps, return, normalized_score``), SB3 logs and PNGs (the pool's Pareto front, the learning curve, the
-bandit's selection heat map).
+the models (``pool.zip``, ``<algo>.zip`` and ``policies/*.zip`` for HiP3 and the LS pool; ``mopo.zip``, ``ensemble.pt``
+and ``mopo_mbpo.zip`` for MOPO + MBPO; ``<algo>.zip`` otherwise), ``evaluations.csv`` (``online_steps, return,
+normalized_score``), SB3 logs and PNGs (the learning curve; for the pools also their Pareto front and the bandit's
+selection heat map). ``sac`` and ``mbpo`` learn from the online env alone and take no dataset.
 """
 
 import argparse
+import functools
 import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -26,6 +30,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
+from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
@@ -34,7 +39,20 @@ from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.mosaic import MOSAIC
 
-ALGOS = ("hip3", "mosaic", "sac")
+ALGOS = ("hip3", "mosaic", "sac", "mbpo", "mopo_mbpo", "ls_pool")
+#: Algorithms that learn from the online env alone; the others start from an offline dataset.
+ONLINE_ALGOS = ("sac", "mbpo")
+#: Names in the plots.
+ALGO_NAMES = {
+    "hip3": "HiP3",
+    "mosaic": "MOSAIC",
+    "sac": "SAC",
+    "mbpo": "MBPO",
+    "mopo_mbpo": "MOPO + MBPO",
+    "ls_pool": "Linear scalarization",
+}
+#: SAC settings of ``mopo_mbpo`` that its offline MOPO stage shares with the online MBPO stage (the rest are MBPO's).
+MOPO_SAC_KEYS = ("policy_kwargs", "learning_rate", "batch_size", "gamma", "tau", "ent_coef", "target_entropy")
 
 #: Transitions of a dataset generated on the fly, per preset (medium-replay keeps its whole replay buffer).
 DATASET_SIZES = {"smoke": 2_000, "mini": 100_000, "paper": 1_000_000}
@@ -107,12 +125,76 @@ def write_evaluations(folder: str, env_id: str, records: list[dict[str, Any]]) -
     return frame
 
 
-def train_hip3(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str, dataset: OfflineDataset) -> list[dict]:
+def dataset_kind(spec: str, dataset: OfflineDataset) -> str | None:
+    """The D4RL kind of ``--dataset``: the kind itself, or the one a dataset file records in its metadata."""
+    return spec if spec in DATASET_KINDS else dataset.metadata.get("kind")
+
+
+def with_mopo_config(hyperparams: dict[str, Any], env_id: str, kind: str | None) -> dict[str, Any]:
+    """
+    ``hyperparams`` with MOPO's (h, lambda) of :data:`~sb3_hip3.baselines.MOPO_CONFIGS` for the dataset where the
+    files leave ``offline_rollout_length`` or ``penalty_coef`` unset.
+
+    :raises ValueError: when one is unset and MOPO has no config for the dataset.
+    """
+    missing = [key for key in ("offline_rollout_length", "penalty_coef") if key not in hyperparams]
+    if not missing:
+        return hyperparams
+    config = MOPO_CONFIGS.get((env_family(env_id), str(kind)))
+    if config is None:
+        known = ", ".join(f"{family}-{name}" for family, name in MOPO_CONFIGS)
+        raise ValueError(
+            f"MOPO has no (h, lambda) for the {env_family(env_id)} dataset of kind {kind!r} (it has {known}): "
+            f"set {' and '.join(missing)} in a --conf-file"
+        )
+    rollout_length, penalty_coef = config
+    return {"offline_rollout_length": rollout_length, "penalty_coef": penalty_coef, **hyperparams}
+
+
+def _log_formats(verbose: int) -> list[str]:
+    return ["stdout", "csv", "tensorboard"] if verbose else ["csv", "tensorboard"]
+
+
+def _learn_online(
+    model: SAC,
+    args: argparse.Namespace,
+    folder: str,
+    n_timesteps: int,
+    eval_freq: int,
+    n_eval_episodes: int,
+    log_folder: str | None = None,
+) -> list[dict]:
+    """
+    ``n_timesteps`` real steps of a SAC-based learner on the online env, its learning curve measured on a second
+    instance; writes ``<algo>.zip``, ``evaluations.csv``, ``learning_curve.png`` and the SB3 logs (in ``log_folder``).
+    """
+    from sb3_hip3.plots import plot_learning_curves
+
+    online_env = args.online_env or args.env
+    model.set_logger(configure(log_folder or folder, _log_formats(args.verbose)))
+    evaluation = EvaluationCallback(Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes)
+    model.learn(n_timesteps, callback=evaluation, progress_bar=args.verbose > 0)
+    model.save(os.path.join(folder, f"{args.algo}.zip"))
+    frame = write_evaluations(folder, online_env, evaluation.records)
+    name = ALGO_NAMES[args.algo]
+    plot_learning_curves({name: frame}, os.path.join(folder, "learning_curve.png"), title=f"{name} on {online_env}")
+    return evaluation.records
+
+
+def train_hip3(
+    args: argparse.Namespace,
+    hyperparams: dict[str, Any],
+    folder: str,
+    dataset: OfflineDataset,
+    algorithm: type[HiP3] = HiP3,
+) -> list[dict]:
+    """HiP3, or a subclass with another offline learner (``LinearScalarizationPool``): offline pool, then online."""
     from sb3_hip3.plots import plot_bandit_heatmap, plot_learning_curves, plot_pareto_front
 
+    name = ALGO_NAMES[args.algo]
     n_timesteps = hyperparams.pop("n_timesteps")
     hyperparams.pop("policy", None)
-    hip3 = HiP3(
+    hip3 = algorithm(
         args.env,
         run_dir=folder,
         n_jobs=args.n_jobs,
@@ -125,20 +207,22 @@ def train_hip3(args: argparse.Namespace, hyperparams: dict[str, Any], folder: st
     start = time.perf_counter()
     hip3.learn_offline(dataset, progress_bar=args.verbose > 0)
     assert hip3.pool is not None
+    # Only MOSAIC learns toward the reference vectors; a SAC pool's entries carry them unused.
+    vectors = np.unique([entry.reference_vector for entry in hip3.pool], axis=0)
     plot_pareto_front(
         hip3.pool.objectives,
         os.path.join(folder, "pareto_front.png"),
-        reference_vectors=np.unique([entry.reference_vector for entry in hip3.pool], axis=0),
-        title=f"HiP3 pool on {args.env} (model rollouts)",
+        reference_vectors=vectors if issubclass(algorithm.pool_algorithm, MOSAIC) else None,
+        title=f"{name} pool on {args.env} (model rollouts)",
     )
     online_env = args.online_env or args.env
     hip3.finetune(online_env, n_timesteps, progress_bar=args.verbose > 0)
-    hip3.save(os.path.join(folder, "hip3.zip"))
+    hip3.save(os.path.join(folder, f"{args.algo}.zip"))
     os.makedirs(os.path.join(folder, "policies"), exist_ok=True)
     for i, model in enumerate(hip3.arm_models):
         model.save(os.path.join(folder, "policies", f"policy-{i}.zip"))
     frame = write_evaluations(folder, online_env, hip3.evaluations)
-    plot_learning_curves({"HiP3": frame}, os.path.join(folder, "learning_curve.png"), title=f"HiP3 on {online_env}")
+    plot_learning_curves({name: frame}, os.path.join(folder, "learning_curve.png"), title=f"{name} on {online_env}")
     steps = hip3.topk_steps + np.arange(len(hip3.bandit_probabilities))
     heatmap = os.path.join(folder, "bandit_heatmap.png")
     plot_bandit_heatmap(hip3.bandit_probabilities, heatmap, steps=steps, title=f"{hip3.bandit_name} selection on {online_env}")
@@ -169,7 +253,7 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     )
     hyperparams.setdefault("reward_bounds", (float(dataset.rewards.min()), float(dataset.rewards.max())))
     model = MOSAIC(policy, model_env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
-    model.set_logger(configure(folder, ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"]))
+    model.set_logger(configure(folder, _log_formats(args.verbose)))
     # The real env only measures the learning curve; MOSAIC itself learns from the model alone.
     evaluation = EvaluationCallback(
         Monitor(gym.make(args.online_env or args.env)), args.env, eval_freq, n_eval_episodes, steps_per_call=rollout_batch_size
@@ -182,21 +266,62 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
 
 
 def train_sac(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str) -> list[dict]:
-    from sb3_hip3.plots import plot_learning_curves
-
+    """SAC from scratch on the online env."""
     n_timesteps = hyperparams.pop("n_timesteps")
     policy = hyperparams.pop("policy", "MlpPolicy")
     eval_freq = hyperparams.pop("eval_freq", 1000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
-    online_env = args.online_env or args.env
-    model = SAC(policy, Monitor(gym.make(online_env)), seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
-    model.set_logger(configure(folder, ["stdout", "csv", "tensorboard"] if args.verbose else ["csv", "tensorboard"]))
-    evaluation = EvaluationCallback(Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes)
-    model.learn(n_timesteps, callback=evaluation, progress_bar=args.verbose > 0)
-    model.save(os.path.join(folder, "sac.zip"))
-    frame = write_evaluations(folder, online_env, evaluation.records)
-    plot_learning_curves({"SAC": frame}, os.path.join(folder, "learning_curve.png"), title=f"SAC on {online_env}")
-    return evaluation.records
+    env = Monitor(gym.make(args.online_env or args.env))
+    model = SAC(policy, env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
+    return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
+
+
+def train_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str) -> list[dict]:
+    """MBPO from scratch on the online env: its model is learned from the real steps alone, with ``--env``'s termination."""
+    n_timesteps = hyperparams.pop("n_timesteps")
+    policy = hyperparams.pop("policy", "MlpPolicy")
+    eval_freq = hyperparams.pop("eval_freq", 1000)
+    n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
+    env = Monitor(gym.make(args.online_env or args.env))
+    model = MBPO(policy, env, env_id=args.env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
+    return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
+
+
+def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str, dataset: OfflineDataset) -> list[dict]:
+    """
+    MOPO + MBPO: fit the ensemble on the dataset, train MOPO for ``offline_updates`` gradient updates on the penalized
+    model env started from the dataset's states, then fine-tune that policy and the same ensemble online with MBPO.
+    Offline logs go to ``offline/``, online ones to ``online/``.
+    """
+    n_timesteps = hyperparams.pop("n_timesteps")
+    policy = hyperparams.pop("policy", "MlpPolicy")
+    eval_freq = hyperparams.pop("eval_freq", 1000)
+    n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
+    offline_updates = hyperparams.pop("offline_updates")
+    rollout_length = hyperparams.pop("offline_rollout_length")
+    rollout_batch_size = hyperparams.pop("offline_rollout_batch_size")
+    penalty_coef = hyperparams.pop("penalty_coef")
+    ensemble_kwargs = hyperparams.pop("ensemble_kwargs", {})
+    env = gym.make(args.env)
+    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
+    ensemble = ProbabilisticEnsemble(
+        env.observation_space, env.action_space, seed=args.seed, device=args.device, **ensemble_kwargs
+    )
+    ensemble.fit(dataset, progress_bar=args.verbose > 0, **hyperparams.get("model_fit_kwargs", {}))
+    ensemble.save(os.path.join(folder, "ensemble.pt"))
+    model_env = ModelEnvVecEnv(
+        ensemble, dataset.observations, env_id=args.env, horizon=rollout_length, n_envs=rollout_batch_size, seed=args.seed
+    )
+    sac_kwargs = {key: hyperparams[key] for key in MOPO_SAC_KEYS if key in hyperparams}
+    common = {"seed": args.seed, "device": args.device, "verbose": args.verbose}
+    mopo = MOPO(policy, model_env, penalty_coef=penalty_coef, **sac_kwargs, **common)
+    # As HiP3's offline jobs: no stdout tables (SB3 dumps every 4 of the many short model episodes), a progress bar.
+    mopo.set_logger(configure(os.path.join(folder, "offline"), ["csv", "tensorboard"]))
+    mopo.learn(offline_updates * rollout_batch_size, progress_bar=args.verbose > 0)
+    mopo.save(os.path.join(folder, "mopo.zip"))
+    online_env = Monitor(gym.make(args.online_env or args.env))
+    model = MBPO.from_offline(mopo, online_env, ensemble, env_id=args.env, **hyperparams, **common)
+    return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes, os.path.join(folder, "online"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -207,6 +332,16 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    dataset = None
+    if args.algo not in ONLINE_ALGOS:
+        dataset = resolve_dataset(args.dataset, args.env, args.preset, args.data_dir, args.seed, args.verbose)
+    if args.algo == "mopo_mbpo":
+        assert dataset is not None
+        try:
+            hyperparams = with_mopo_config(hyperparams, args.env, dataset_kind(args.dataset, dataset))
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     folder = run_folder(args.log_folder, args.algo, args.env)
     write_atomically(
         os.path.join(folder, "config.yml"), yaml.safe_dump({"args": vars(args), "hyperparams": _plain(hyperparams)})
@@ -215,12 +350,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Run folder: {folder}")
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
-    if args.algo == "sac":
-        records = train_sac(args, hyperparams, folder)
+    if dataset is None:
+        records = {"sac": train_sac, "mbpo": train_mbpo}[args.algo](args, hyperparams, folder)
     else:
-        dataset = resolve_dataset(args.dataset, args.env, args.preset, args.data_dir, args.seed, args.verbose)
-        train = train_hip3 if args.algo == "hip3" else train_mosaic
-        records = train(args, hyperparams, folder, dataset)
+        trainers: dict[str, Callable[[argparse.Namespace, dict[str, Any], str, OfflineDataset], list[dict]]] = {
+            "hip3": train_hip3,
+            "mosaic": train_mosaic,
+            "mopo_mbpo": train_mopo_mbpo,
+            "ls_pool": functools.partial(train_hip3, algorithm=LinearScalarizationPool),
+        }
+        records = trainers[args.algo](args, hyperparams, folder, dataset)
     final = records[-1]
     print(
         f"Final normalized score {final['normalized_score']:.1f} (return {final['return']:.1f}) after "

@@ -80,7 +80,7 @@ def test_mbpo_learns_and_round_trips(tmp_path):
     assert after > before + 30 and after > -25
     assert model.replay_buffer.model_buffer is not None and model.replay_buffer.model_buffer.size() > 0
     model.save(tmp_path / "mbpo.zip")
-    loaded = MBPO.load(tmp_path / "mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu")
+    loaded = MBPO.load(tmp_path / "mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu", termination_fn=never_terminates)
     observations = np.linspace(-2, 2, 9, dtype=np.float32).reshape(-1, 1)
     np.testing.assert_array_equal(
         loaded.predict(observations, deterministic=True)[0], model.predict(observations, deterministic=True)[0]
@@ -150,7 +150,9 @@ def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
     assert mean_return(fine_tuned) > before + 10
     # A given ensemble's architecture travels with the zip.
     fine_tuned.save(tmp_path / "mopo_mbpo.zip")
-    reloaded = MBPO.load(tmp_path / "mopo_mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu")
+    reloaded = MBPO.load(
+        tmp_path / "mopo_mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu", termination_fn=never_terminates
+    )
     assert reloaded.ensemble.hidden_sizes == (32, 32)
     np.testing.assert_array_equal(
         reloaded.predict(observations, deterministic=True)[0], fine_tuned.predict(observations, deterministic=True)[0]

@@ -3,15 +3,23 @@ from pathlib import Path
 
 import pytest
 import yaml
+from stable_baselines3 import SAC
 from torch import nn
 
+from sb3_hip3.baselines import MBPO, LinearScalarizationPool
+from sb3_hip3.baselines.ls_pool import DEFAULT_PENALTIES
+from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.common import hyperparams as hp
+from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import HIP3_KEYS, PRESETS, base_env_id, load_hyperparams, parse_kwargs
+from sb3_hip3.hip3 import HiP3
 from sb3_hip3.mosaic import MOSAIC
 
 REPO_HYPERPARAMS = Path(__file__).resolve().parents[1] / "hyperparams"
 BASE_ENVS = ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4")
 NOVEL_ENVS = ("HopperNovel-v4", "HalfCheetahNovel-v4", "Walker2dNovel-v4")
+SHIPPED = ("hip3", "mosaic", "sac", "mbpo", "mopo_mbpo", "ls_pool")
+BASELINES = ("mbpo", "mopo_mbpo", "ls_pool")
 
 
 def shipped(algo: str) -> dict:
@@ -26,8 +34,9 @@ def write_yaml(path: Path, content: dict) -> Path:
 
 def test_files_are_found_in_the_checkout():
     assert hp.default_hyperparams_dir().resolve() == REPO_HYPERPARAMS
-    for algo in ("hip3", "mosaic", "sac"):
+    for algo in SHIPPED:
         assert (REPO_HYPERPARAMS / f"{algo}.yml").is_file()
+    assert set(hp.ALLOWED_KEYS) == set(SHIPPED)
 
 
 def test_paper_block_is_table_6():
@@ -73,9 +82,17 @@ def test_env_blocks_merge_the_paper_block(env_id, rollout_length, updates_per_st
 @pytest.mark.parametrize("preset", PRESETS)
 @pytest.mark.parametrize("env_id", BASE_ENVS + NOVEL_ENVS)
 def test_every_shipped_combination_resolves(env_id, preset):
-    assert set(load_hyperparams("hip3", env_id, preset)) == set(HIP3_KEYS)
-    assert load_hyperparams("sac", env_id, preset)["policy"] == "MlpPolicy"
-    assert load_hyperparams("mosaic", env_id, preset)["policy"] == "MlpPolicy"
+    # Every key but mosaic_kwargs (extra MOSAIC arguments), which the shipped files leave to MOSAIC's defaults.
+    assert set(load_hyperparams("hip3", env_id, preset)) == set(HIP3_KEYS) - {"mosaic_kwargs"}
+    assert set(load_hyperparams("ls_pool", env_id, preset)) == hp.ALLOWED_KEYS["ls_pool"] - {"mosaic_kwargs"}
+    for algo in ("sac", "mosaic", "mbpo", "mopo_mbpo"):
+        assert load_hyperparams(algo, env_id, preset)["policy"] == "MlpPolicy"
+    for algo in ("mbpo", "mopo_mbpo"):
+        params = load_hyperparams(algo, env_id, preset)
+        assert params["rollout_schedule"] == list(MBPO_ROLLOUT_SCHEDULES[env_family(env_id)])
+        assert {"n_timesteps", "gradient_steps", "model_train_freq", "rollout_batch_size", "eval_freq"} <= set(params)
+    offline = {"offline_rollout_batch_size", "offline_updates"}
+    assert offline <= set(load_hyperparams("mopo_mbpo", env_id, preset))
 
 
 def test_presets_override_the_env_block():
@@ -98,6 +115,57 @@ def test_presets_override_the_env_block():
     assert load_hyperparams("sac", "Hopper-v4", "smoke")["learning_starts"] < 300
 
 
+@pytest.mark.parametrize("env_id, updates_per_step", [("Hopper-v4", 20), ("HalfCheetah-v4", 40), ("Walker2d-v4", 20)])
+def test_mbpo_paper_block_is_mbpos(env_id, updates_per_step):
+    for algo in ("mbpo", "mopo_mbpo"):
+        params = load_hyperparams(algo, env_id)
+        assert params["gradient_steps"] == updates_per_step
+        assert (params["model_train_freq"], params["rollout_batch_size"]) == (250, 100_000)
+        assert (params["real_ratio"], params["model_retain_epochs"]) == (0.05, 1)
+        assert params["ensemble_kwargs"] == {"n_models": 7, "n_elites": 5, "hidden_sizes": (200, 200, 200, 200)}
+        assert params["n_timesteps"] == load_hyperparams("hip3", env_id)["n_timesteps"] == 100_000
+    assert load_hyperparams("mbpo", env_id)["learning_starts"] == 5000
+    # MOPO + MBPO starts online from the offline policy; MOPO's (h, lambda) come from MOPO_CONFIGS per dataset.
+    mopo_mbpo = load_hyperparams("mopo_mbpo", env_id)
+    assert mopo_mbpo["learning_starts"] == 0
+    assert not {"penalty_coef", "offline_rollout_length"} & set(mopo_mbpo)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize("env_id", BASE_ENVS + NOVEL_ENVS)
+def test_baselines_get_hip3s_budget(env_id, preset):
+    hip3 = load_hyperparams("hip3", env_id, preset)
+    # ls_pool.yml is hip3.yml without the reference-vector keys, with as many penalties as reference vectors.
+    ls_pool = load_hyperparams("ls_pool", env_id, preset)
+    assert {key: value for key, value in ls_pool.items() if key != "penalties"} == {
+        key: value for key, value in hip3.items() if key not in hp.REFERENCE_VECTOR_KEYS
+    }
+    assert len(ls_pool["penalties"]) == hip3["n_reference_vectors"]
+    # MOPO: HiP3's offline updates n (Tg + 2 Tl) Te and parallel model rollouts.
+    mopo_mbpo = load_hyperparams("mopo_mbpo", env_id, preset)
+    per_vector = hip3["n_global_blocks"] + 2 * hip3["n_local_blocks"]
+    assert mopo_mbpo["offline_updates"] == hip3["n_reference_vectors"] * per_vector * hip3["block_steps"]
+    assert mopo_mbpo["offline_rollout_batch_size"] == hip3["offline_rollout_batch_size"]
+    if preset == "paper":
+        return  # MBPO's own values, see test_mbpo_paper_block_is_mbpos
+    for algo in ("mbpo", "mopo_mbpo"):
+        params = load_hyperparams(algo, env_id, preset)
+        same = ("n_timesteps", "gradient_steps", "policy_kwargs", "ensemble_kwargs", "model_fit_kwargs", "batch_size")
+        same += ("model_train_freq", "eval_freq", "n_eval_episodes")
+        assert {key: params[key] for key in same} == {key: hip3[key] for key in same}, algo
+        assert params["rollout_batch_size"] == hip3["online_rollout_batch_size"]
+    # MBPO's warm-up is sac.yml's, the from-scratch baseline's.
+    assert (
+        load_hyperparams("mbpo", env_id, preset)["learning_starts"]
+        == load_hyperparams("sac", env_id, preset)["learning_starts"]
+    )
+
+
+def test_ls_pool_penalties():
+    assert load_hyperparams("ls_pool", "Hopper-v4")["penalties"] == list(DEFAULT_PENALTIES)
+    assert load_hyperparams("ls_pool", "Hopper-v4", "smoke")["penalties"] == [0.0, 5.0]
+
+
 def test_every_preset_offline_budget_is_consistent():
     for preset in PRESETS:
         params = load_hyperparams("hip3", "Hopper-v4", preset)
@@ -109,7 +177,8 @@ def test_novel_id_uses_the_base_block():
     assert base_env_id("HalfCheetahNovel-v4") == "HalfCheetah-v4"
     assert base_env_id("Hopper-v4") is None
     for base, novel in zip(BASE_ENVS, NOVEL_ENVS):
-        assert load_hyperparams("hip3", novel, "mini") == load_hyperparams("hip3", base, "mini")
+        for algo in ("hip3", *BASELINES):
+            assert load_hyperparams(algo, novel, "mini") == load_hyperparams(algo, base, "mini")
         assert load_hyperparams("mosaic", novel) == load_hyperparams("mosaic", base)
         # sac.yml has the novel ids itself, for rl-zoo3, which reads it without this fallback.
         assert novel in shipped("sac")
@@ -135,6 +204,11 @@ def test_string_kwargs_are_parsed():
     assert parse_kwargs(None) == {}
     assert parse_kwargs("{'a': (1, 2), 'b': -0.5}") == {"a": (1, 2), "b": -0.5}
     assert parse_kwargs("dict(activation_fn=nn.ReLU)")["activation_fn"] is nn.ReLU
+    for algo in ("mbpo", "mopo_mbpo"):
+        params = load_hyperparams(algo, "Walker2d-v4", "smoke", overrides={"replay_buffer_kwargs": "dict(real_ratio=0.1)"})
+        assert params["model_fit_kwargs"] == {"max_epochs": 5}
+        assert params["replay_buffer_kwargs"] == {"real_ratio": 0.1}
+    assert load_hyperparams("ls_pool", "Hopper-v4", "mini")["bandit_kwargs"] == {"omega": 1.0, "learning_rate": 0.1}
 
 
 @pytest.mark.parametrize(
@@ -187,6 +261,21 @@ def test_unknown_key_is_named(tmp_path):
         load_hyperparams("sac", "Hopper-v4", overrides={"reference_vector": [0.5, 0.5]})
     with pytest.raises(ValueError, match="'seed'"):
         load_hyperparams("mosaic", "Hopper-v4", overrides={"seed": 0})
+    # The baselines: MOPO's keys are not MBPO's, MBPO sets its own replay buffer, the LS pool has no reference vectors.
+    for algo, key in (
+        ("mbpo", "penalty_coef"),
+        ("mbpo", "replay_buffer_class"),
+        ("mbpo", "env_id"),
+        ("mopo_mbpo", "reference_vector"),
+        ("mopo_mbpo", "rollout_lenght"),
+        ("ls_pool", "n_reference_vectors"),
+        ("ls_pool", "constraint_threshold"),
+    ):
+        with pytest.raises(ValueError, match=rf"'{key}'.*{algo}"):
+            load_hyperparams(algo, "Hopper-v4", "smoke", overrides={key: 1})
+    conf = write_yaml(tmp_path / "baseline.yml", {"mini": {"offline_update": 10}})
+    with pytest.raises(ValueError, match=r"'offline_update'.*preset mini"):
+        load_hyperparams("mopo_mbpo", "Hopper-v4", "mini", conf_file=conf)
 
 
 def test_unknown_env_lists_known_ones():
@@ -236,3 +325,17 @@ def test_allowed_keys_follow_the_constructors():
     assert mosaic_arguments == set(hp.MOSAIC_KEYS)
     assert hp.ALLOWED_KEYS["mosaic"] - mosaic_arguments == set(hp.MODEL_ENV_KEYS + hp.ZOO_KEYS) - {"n_envs"}
     assert {"learning_starts", "train_freq", "policy_kwargs"} <= hp.ALLOWED_KEYS["sac"]
+    # MBPO: its own arguments (less those its caller sets) and SAC's, less the replay buffer class it fixes.
+    sac_keys = set(inspect.signature(SAC.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
+    mbpo_arguments = set(inspect.signature(MBPO.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
+    mbpo_arguments -= {"env_id", "termination_fn", "ensemble", "kwargs"}
+    assert mbpo_arguments - sac_keys == set(hp.MBPO_MODEL_KEYS)
+    assert set(hp.MBPO_KEYS) == set(hp.MBPO_MODEL_KEYS) | sac_keys - {"replay_buffer_class"}
+    assert hp.ALLOWED_KEYS["mbpo"] == set(hp.MBPO_KEYS + hp.RUN_KEYS)
+    assert hp.ALLOWED_KEYS["mopo_mbpo"] == hp.ALLOWED_KEYS["mbpo"] | set(hp.MOPO_OFFLINE_KEYS)
+    # The LS pool: HiP3's arguments but the reference vectors', and its penalties.
+    ls_pool_arguments = set(inspect.signature(LinearScalarizationPool.__init__).parameters) - {"self", "env_id", "kwargs"}
+    hip3_arguments = set(inspect.signature(HiP3.__init__).parameters)
+    assert ls_pool_arguments == {"penalties"}
+    assert set(hp.REFERENCE_VECTOR_KEYS) <= hip3_arguments
+    assert hp.ALLOWED_KEYS["ls_pool"] == set(HIP3_KEYS) - set(hp.REFERENCE_VECTOR_KEYS) | ls_pool_arguments

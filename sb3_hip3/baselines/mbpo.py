@@ -30,7 +30,7 @@ class MBPO(SAC):
 
     :param env_id: gymnasium id (or family) whose termination function the model rollouts use; default: the env's.
     :param termination_fn: an explicit termination function instead (for envs outside the known families); it is
-        not saved with the model: set ``model.termination_fn`` again after ``MBPO.load``.
+        not saved with the model: pass it again to ``MBPO.load(path, env, termination_fn=fn)``.
     :param ensemble: a (possibly pre-trained) world model; default: a new one with ``ensemble_kwargs``.
     :param model_train_freq: real steps between model updates (MBPO: 250).
     :param rollout_length: k when ``rollout_schedule`` is None.

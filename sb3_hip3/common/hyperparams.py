@@ -1,7 +1,8 @@
 """
 rl-zoo-style hyper-parameter files: ``hyperparams/<algo>.yml`` resolved for one env id and one preset.
 
-Layout of a file (the shipped ``hip3.yml``, ``mosaic.yml``, ``sac.yml`` and any ``conf_file`` alike)::
+Layout of a file (the shipped ``hip3.yml``, ``mosaic.yml``, ``sac.yml``, ``mbpo.yml``, ``mopo_mbpo.yml``, ``ls_pool.yml``
+and any ``conf_file`` alike)::
 
     paper: &paper            # Table 6 of the paper; merged into every env block with YAML's ``<<: *paper``
       learning_rate: !!float 3e-4
@@ -21,7 +22,7 @@ shipped file lacks); ``overrides`` come last. Each layer's keys are checked agai
 Where the shipped files are found: ``sb3_hip3/hyperparams/`` inside the installed package (a wheel ships them
 there) or, in a source checkout, the repository's top-level ``hyperparams/`` folder next to ``sb3_hip3/``.
 
-The values of ``policy_kwargs``, ``bandit_kwargs`` and ``ensemble_kwargs`` may be strings, as in rl-zoo
+The values of the :data:`KWARGS_KEYS` (``policy_kwargs``, ``ensemble_kwargs``, ...) may be strings, as in rl-zoo
 (``"dict(net_arch=[256, 256], activation_fn=nn.ReLU)"``). rl-zoo ``eval``s them; here they are parsed with
 :mod:`ast` instead, accepting only literals, ``dict(...)`` calls and the torch activations of
 :data:`ACTIVATION_FUNCTIONS`, so a hyper-parameter file cannot run code.
@@ -39,12 +40,20 @@ import yaml
 from stable_baselines3 import SAC
 from torch import nn
 
-#: Presets every shipped file defines. ``paper`` is Table 6; ``mini`` runs in minutes and ``smoke`` in seconds on 2 CPU
-#: cores (see PROTOCOL.md). These names are reserved: no env block may use them.
+#: Presets every shipped file defines. ``paper`` is Table 6 (a baseline's file: its own paper's values); ``mini`` runs in
+#: minutes and ``smoke`` in seconds on 2 CPU cores (see PROTOCOL.md), every file at the budgets of ``hip3.yml``'s preset.
+#: These names are reserved: no env block may use them.
 PRESETS = ("paper", "mini", "smoke")
 
 #: Keys whose string values are parsed into dicts.
-KWARGS_KEYS = ("policy_kwargs", "bandit_kwargs", "ensemble_kwargs", "mosaic_kwargs", "model_fit_kwargs")
+KWARGS_KEYS = (
+    "policy_kwargs",
+    "bandit_kwargs",
+    "ensemble_kwargs",
+    "mosaic_kwargs",
+    "model_fit_kwargs",
+    "replay_buffer_kwargs",
+)
 
 #: ``nn.<name>`` (also written ``th.nn.<name>`` or ``torch.nn.<name>``) accepted inside a kwargs string.
 ACTIVATION_FUNCTIONS: dict[str, type[nn.Module]] = {
@@ -150,12 +159,42 @@ CALLER_ARGUMENTS = ("self", "env", "seed", "verbose", "device", "tensorboard_log
 
 _SAC_KEYS = tuple(name for name in inspect.signature(SAC.__init__).parameters if name not in CALLER_ARGUMENTS)
 
+#: Keys the training CLI reads itself around the learner: the online budget and the learning-curve evaluations.
+RUN_KEYS = ("n_timesteps", "eval_freq", "n_eval_episodes")
+
+#: MBPO's own constructor arguments (``sb3_hip3.baselines.MBPO``), the Dyna loop's settings. Listed, not read from MBPO,
+#: for the reason given at :data:`MOSAIC_KEYS`; its caller sets ``env_id``, ``termination_fn`` and ``ensemble``.
+MBPO_MODEL_KEYS = (
+    "ensemble_kwargs",
+    "model_train_freq",
+    "rollout_length",
+    "rollout_schedule",
+    "rollout_batch_size",
+    "model_retain_epochs",
+    "real_ratio",
+    "model_fit_kwargs",
+)
+
+#: MBPO's keys: its own and SAC's, less ``replay_buffer_class`` (MBPO's is always its mixed real / model buffer).
+MBPO_KEYS = MBPO_MODEL_KEYS + tuple(key for key in _SAC_KEYS if key != "replay_buffer_class")
+
+#: The offline MOPO stage of MOPO + MBPO: lambda and h (default: ``MOPO_CONFIGS`` for the dataset), the model VecEnv's
+#: n_envs, and the number of SAC gradient updates (one per model VecEnv step).
+MOPO_OFFLINE_KEYS = ("penalty_coef", "offline_rollout_length", "offline_rollout_batch_size", "offline_updates")
+
+#: HiP3's keys that only place or constrain MOSAIC's reference vectors. The linear-scalarization pool trains SAC on one
+#: penalty per job instead, so it takes ``penalties`` (whose length is the number of jobs) in their place.
+REFERENCE_VECTOR_KEYS = ("n_reference_vectors", "tau_a", "tau_b", "epsilon", "constraint_threshold")
+
 #: Allowed keys per algorithm.
 ALLOWED_KEYS: dict[str, frozenset[str]] = {
     "hip3": frozenset(HIP3_KEYS),
     # n_envs is rollout_batch_size here.
     "mosaic": frozenset(MOSAIC_KEYS + MODEL_ENV_KEYS + tuple(key for key in ZOO_KEYS if key != "n_envs")),
     "sac": frozenset(_SAC_KEYS + ZOO_KEYS),
+    "mbpo": frozenset(MBPO_KEYS + RUN_KEYS),
+    "mopo_mbpo": frozenset(MBPO_KEYS + RUN_KEYS + MOPO_OFFLINE_KEYS),
+    "ls_pool": frozenset(("penalties", *(key for key in HIP3_KEYS if key not in REFERENCE_VECTOR_KEYS))),
 }
 
 _NOVEL_ID = re.compile(r"^(?P<name>.+)Novel(?P<version>-v\d+)$")
@@ -284,7 +323,8 @@ def load_hyperparams(
     """
     The hyper-parameters of ``algo`` on ``env_id`` under ``preset``.
 
-    :param algo: ``"hip3"``, ``"mosaic"`` or ``"sac"``: reads ``<algo>.yml`` of :func:`default_hyperparams_dir`.
+    :param algo: a key of :data:`ALLOWED_KEYS` (``"hip3"``, ``"mbpo"``, ...): reads ``<algo>.yml`` of
+        :func:`default_hyperparams_dir`.
     :param env_id: a gymnasium id with a block in the file; a novel-task id falls back on its base env's block.
     :param preset: ``"paper"`` (Table 6), ``"mini"`` or ``"smoke"``.
     :param conf_file: a YAML file of the same layout whose values override the shipped ones.
