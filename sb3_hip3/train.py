@@ -209,11 +209,12 @@ def train_hip3(
     assert hip3.pool is not None
     # Only MOSAIC learns toward the reference vectors; a SAC pool's entries carry them unused.
     vectors = np.unique([entry.reference_vector for entry in hip3.pool], axis=0)
+    # In MOSAIC's normalized objective space, where the reference vectors' rays mean something.
     plot_pareto_front(
-        hip3.pool.objectives,
+        hip3.normalized_pool_objectives(),
         os.path.join(folder, "pareto_front.png"),
         reference_vectors=vectors if issubclass(algorithm.pool_algorithm, MOSAIC) else None,
-        title=f"{name} pool on {args.env} (model rollouts)",
+        title=f"{name} pool on {args.env} (model rollouts, normalized)",
     )
     online_env = args.online_env or args.env
     hip3.finetune(online_env, n_timesteps, progress_bar=args.verbose > 0)
