@@ -11,32 +11,17 @@ gradient steps spent in the correction stage.
 """
 
 import argparse
-import os
 import sys
-import tempfile
 
-import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import reference_vectors
+from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.mosaic import DEFAULT_CONSTRAINT_THRESHOLD
-
-
-class OneStepTradeoffEnv(gym.Env):
-    observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        return np.zeros(1, dtype=np.float32), {}
-
-    def step(self, action):
-        a = float(np.clip(action[0], -1.0, 1.0))
-        return np.zeros(1, dtype=np.float32), a, True, False, {"uncertainty": 1.5 * (a + 1.0)}
 
 
 class StageRecorder(BaseCallback):
@@ -119,12 +104,8 @@ def main() -> None:
         "",
     ]
     if args.out:
-        directory = os.path.dirname(os.path.abspath(args.out))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-        with os.fdopen(fd, "w") as file:
-            file.write("\n".join(lines))
-        os.replace(tmp, args.out)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

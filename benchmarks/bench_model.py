@@ -12,7 +12,6 @@ import argparse
 import os
 import platform
 import sys
-import tempfile
 import time
 
 import gymnasium as gym
@@ -21,6 +20,7 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
 
@@ -112,12 +112,8 @@ def main() -> None:
         "",
     ]
     if args.out:
-        directory = os.path.dirname(os.path.abspath(args.out))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-        with os.fdopen(fd, "w") as file:
-            file.write("\n".join(lines))
-        os.replace(tmp, args.out)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

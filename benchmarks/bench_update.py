@@ -12,7 +12,6 @@ import argparse
 import os
 import platform
 import sys
-import tempfile
 import time
 
 import gymnasium as gym
@@ -22,6 +21,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.mosaic import MOSAIC
 
 
@@ -113,12 +113,8 @@ def main() -> None:
         "",
     ]
     if args.out:
-        directory = os.path.dirname(os.path.abspath(args.out))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-        with os.fdopen(fd, "w") as file:
-            file.write("\n".join(lines))
-        os.replace(tmp, args.out)
+        with atomic_path(args.out) as tmp:
+            tmp.write_text("\n".join(lines))
 
 
 if __name__ == "__main__":

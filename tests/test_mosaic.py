@@ -1,33 +1,12 @@
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic import mosaic as mosaic_module
 from sb3_hip3.mosaic.mosaic import alignment, ascent_weights, correction_weights
-
-
-class OneStepTradeoffEnv(gym.Env):
-    """
-    One-step task with a closed-form trade-off: reward a, uncertainty 1.5 (a + 1) for a in [-1, 1].
-
-    With gamma = 0, J_r_norm = (a + 1) / 2 rises and J_u_norm = exp(-(a + 1)) falls with a: optimism wants
-    a = 1, pessimism a = -1.
-    """
-
-    observation_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        return np.zeros(1, dtype=np.float32), {}
-
-    def step(self, action):
-        a = float(np.clip(action[0], -1.0, 1.0))
-        return np.zeros(1, dtype=np.float32), a, True, False, {"uncertainty": 1.5 * (a + 1.0)}
 
 
 class NoUncertaintyEnv(OneStepTradeoffEnv):
