@@ -143,6 +143,23 @@ class Layout:
         return os.path.join(self.root, "jobs", job.name)
 
 
+def is_done(job: Job, layout: Layout) -> bool:
+    """
+    A job is done when it left ``done.json`` and, for the jobs that make shared artifacts, the artifact is still there
+    (results folders are committed without their large artifacts: a later run rebuilds those it needs).
+    """
+    if not os.path.exists(os.path.join(layout.job_dir(job), "done.json")):
+        return False
+    if job.kind == "dataset":
+        return os.path.exists(layout.dataset_path(job.env_id, job.dataset))
+    if job.kind == "ensemble":
+        return os.path.exists(layout.ensemble_path(job.env_id, job.dataset, job.seed))
+    if job.kind == "offline":
+        artifact = "mopo.zip" if job.method == "mopo_mbpo" else "pool.zip"
+        return os.path.exists(os.path.join(layout.offline_dir(job), artifact))
+    return True
+
+
 def offline_overrides(job: Job) -> dict[str, Any]:
     return {key: value for key, value in job.overrides if key not in ONLINE_ONLY_KEYS}
 
@@ -402,7 +419,7 @@ def run_benchmark(
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()
     stages = plan(preset, cells, tasks, seeds, methods, ablation, layout)
-    todo = [[job for job in stage if not os.path.exists(os.path.join(layout.job_dir(job), "done.json"))] for stage in stages]
+    todo = [[job for job in stage if not is_done(job, layout)] for stage in stages]
     bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)
     bar.update(sum(len(stage) for stage in stages) - sum(len(stage) for stage in todo))
     failures: list[str] = []

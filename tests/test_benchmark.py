@@ -4,7 +4,7 @@ import os
 import pandas as pd
 import pytest
 
-from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, main, plan, run_benchmark
+from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, is_done, main, plan, run_benchmark
 
 CELL = [("Hopper-v4", "random")]
 
@@ -68,3 +68,14 @@ def test_bad_arguments():
         run_benchmark("smoke", "unused", methods=("dreamer",))
     with pytest.raises(SystemExit):
         main(["--only", "ant-random"])
+
+
+def test_a_missing_artifact_makes_its_job_run_again(tmp_path):
+    layout = Layout(str(tmp_path), None)
+    job = Job("ensemble", "", "Hopper-v4", "random", 0)
+    os.makedirs(layout.job_dir(job))
+    open(os.path.join(layout.job_dir(job), "done.json"), "w").write("{}")
+    assert not is_done(job, layout)
+    os.makedirs(os.path.dirname(layout.ensemble_path("Hopper-v4", "random", 0)))
+    open(layout.ensemble_path("Hopper-v4", "random", 0), "w").write("model")
+    assert is_done(job, layout)
