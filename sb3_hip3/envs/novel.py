@@ -90,6 +90,36 @@ class _NovelDynamicsMixin(MujocoEnv):
         self.gravity = float(gravity)
         self.friction_scale = float(friction_scale)
 
+    def _init_novel(
+        self,
+        gravity: float,
+        friction_scale: float,
+        forward_reward_weight: float,
+        ctrl_cost_weight: float,
+        reset_noise_scale: float,
+        kwargs: dict[str, Any],
+    ) -> None:
+        """The shared body of the novel envs' constructors: knobs, then the v4 env, then pickling."""
+        self._set_dynamics_knobs(gravity, friction_scale)
+        # The v4 env's constructor, next in the MRO of the concrete classes (mypy only sees MujocoEnv here).
+        super().__init__(  # type: ignore[call-arg]
+            forward_reward_weight=forward_reward_weight,
+            ctrl_cost_weight=ctrl_cost_weight,
+            reset_noise_scale=reset_noise_scale,
+            **kwargs,
+        )
+        # The v4 env records its own positional arguments for pickling, which would rebuild this class without the
+        # dynamics knobs; record this constructor's arguments instead.
+        utils.EzPickle.__init__(
+            self,  # type: ignore[arg-type]
+            gravity=gravity,
+            friction_scale=friction_scale,
+            forward_reward_weight=forward_reward_weight,
+            ctrl_cost_weight=ctrl_cost_weight,
+            reset_noise_scale=reset_noise_scale,
+            **kwargs,
+        )
+
     def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         model, data = super()._initialize_simulation()
         model.opt.gravity[2] = self.gravity
@@ -122,24 +152,7 @@ class HopperNovelEnv(_NovelDynamicsMixin, HopperEnv):
         reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["hopper"],
         **kwargs: Any,
     ) -> None:
-        self._set_dynamics_knobs(gravity, friction_scale)
-        super().__init__(
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
-        # HopperEnv records its own positional arguments for pickling, which would rebuild this class without the
-        # dynamics knobs; record this constructor's arguments instead.
-        utils.EzPickle.__init__(
-            self,
-            gravity=gravity,
-            friction_scale=friction_scale,
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
+        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
 
 
 class HalfCheetahNovelEnv(_NovelDynamicsMixin, HalfCheetahEnv):
@@ -164,23 +177,7 @@ class HalfCheetahNovelEnv(_NovelDynamicsMixin, HalfCheetahEnv):
         reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["halfcheetah"],
         **kwargs: Any,
     ) -> None:
-        self._set_dynamics_knobs(gravity, friction_scale)
-        super().__init__(
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
-        # See HopperNovelEnv: pickling must rebuild this class with its own arguments.
-        utils.EzPickle.__init__(
-            self,
-            gravity=gravity,
-            friction_scale=friction_scale,
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
+        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
 
 
 class Walker2dNovelEnv(_NovelDynamicsMixin, Walker2dEnv):
@@ -205,20 +202,4 @@ class Walker2dNovelEnv(_NovelDynamicsMixin, Walker2dEnv):
         reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["walker2d"],
         **kwargs: Any,
     ) -> None:
-        self._set_dynamics_knobs(gravity, friction_scale)
-        super().__init__(
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
-        # See HopperNovelEnv: pickling must rebuild this class with its own arguments.
-        utils.EzPickle.__init__(
-            self,
-            gravity=gravity,
-            friction_scale=friction_scale,
-            forward_reward_weight=forward_reward_weight,
-            ctrl_cost_weight=ctrl_cost_weight,
-            reset_noise_scale=reset_noise_scale,
-            **kwargs,
-        )
+        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
