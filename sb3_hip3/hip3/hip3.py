@@ -213,12 +213,16 @@ class HiP3:
         return np.stack([(per_step[:, 0] - low) / max(high - low, 1e-8), per_step[:, 1]], axis=1)
 
     def _log_pool_metrics(self) -> None:
-        """The pool's hypervolume, EUM and cardinality under MORL-Baselines' keys, in ``<run_dir>/offline``."""
+        """
+        The pool's hypervolume, EUM and cardinality under MORL-Baselines' keys, in ``<run_dir>/offline``: measured in
+        the normalized objective space (both objectives per step in [0, 1]) with the reference point (0, 0), so that
+        pools of different runs and datasets compare.
+        """
         assert self.pool is not None
         logger = configure(
             os.path.join(self.run_dir, "offline"), ["stdout", *self.log_formats] if self.verbose else list(self.log_formats)
         )
-        for key, value in self.pool.metrics().items():
+        for key, value in self.pool.metrics(reference_point=(0.0, 0.0), objectives=self.normalized_pool_objectives()).items():
             logger.record(f"eval/{key}", value)
         logger.record("eval/pool_size", len(self.pool))
         logger.dump(0)

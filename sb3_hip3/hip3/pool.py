@@ -130,15 +130,18 @@ class ParetoPool:
         """Indices of the entries no other entry dominates (ties: identical objectives are all kept)."""
         return np.flatnonzero(non_dominated_mask(self.objectives)).tolist()
 
-    def metrics(self, reference_point: Sequence[float] | None = None) -> dict[str, float]:
+    def metrics(
+        self, reference_point: Sequence[float] | None = None, objectives: np.ndarray | None = None
+    ) -> dict[str, float]:
         """
-        MORL-Baselines' pool metrics on ``objectives``: ``hypervolume`` (2-D, above ``reference_point``), ``eum``
-        (expected utility over 100 evenly spaced weights) and ``cardinality`` (non-dominated policies).
+        MORL-Baselines' pool metrics: ``hypervolume`` (2-D, above ``reference_point``), ``eum`` (expected utility over
+        100 evenly spaced weights) and ``cardinality`` (non-dominated policies).
 
-        :param reference_point: lower-left corner of the hypervolume; default: the pool's nadir (the per-objective
-            minimum), so the hypervolume measures how far the pool spreads beyond its own worst values.
+        :param reference_point: lower-left corner of the hypervolume; default: the nadir of the measured points (the
+            per-objective minimum), so the hypervolume measures how far the pool spreads beyond its own worst values.
+        :param objectives: (n, 2) points to measure instead of ``self.objectives`` (e.g. normalized ones), in entry order.
         """
-        objectives = self.objectives
+        objectives = self.objectives if objectives is None else np.asarray(objectives, dtype=np.float64)
         reference = objectives.min(axis=0) if reference_point is None else np.asarray(reference_point, dtype=np.float64)
         return {
             "hypervolume": hypervolume_2d(objectives, reference),
