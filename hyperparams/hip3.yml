@@ -46,6 +46,7 @@ paper: &paper
   topk_method: 'online'
   topk_rollouts: 1
   topk_horizon: 100
+  fqe_kwargs: "dict(n_steps=2000)"    # topk_method fqe only (Table 10): FQE steps per pool policy, not in Table 6
   bandit: 'linucb'
   # Not in Table 6: omega (confidence weight, Eq. 8) and the learning rate gamma < 1 of Eq. 9.
   bandit_kwargs: "dict(omega=1.0, learning_rate=0.1)"
@@ -88,6 +89,7 @@ mini:
   n_timesteps: 10000
   n_online_policies: 3
   topk_horizon: 50                # 10 policies x 50 steps: 5% of the budget, as 100 x 100 is of the paper's
+  fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
@@ -112,6 +114,7 @@ smoke:
   n_timesteps: 300
   n_online_policies: 2
   topk_horizon: 10
+  fqe_kwargs: "dict(n_steps=50, hidden_sizes=(32, 32))"
   model_train_freq: 100
   model_retain_epochs: 1
   online_rollout_batch_size: 100

@@ -37,6 +37,7 @@ paper: &paper
   topk_method: 'online'
   topk_rollouts: 1
   topk_horizon: 100
+  fqe_kwargs: "dict(n_steps=2000)"    # topk_method fqe only (Table 10): FQE steps per pool policy, not in Table 6
   bandit: 'linucb'
   bandit_kwargs: "dict(omega=1.0, learning_rate=0.1)"
   model_train_freq: 500
@@ -77,6 +78,7 @@ mini:
   n_timesteps: 10000
   n_online_policies: 3
   topk_horizon: 50
+  fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
@@ -101,6 +103,7 @@ smoke:
   n_timesteps: 300
   n_online_policies: 2
   topk_horizon: 10
+  fqe_kwargs: "dict(n_steps=50, hidden_sizes=(32, 32))"
   model_train_freq: 100
   model_retain_epochs: 1
   online_rollout_batch_size: 100

@@ -71,7 +71,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
-    "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model")},
+    "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
 }
 #: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
@@ -82,6 +82,7 @@ ONLINE_ONLY_KEYS = frozenset(
         "topk_method",
         "topk_rollouts",
         "topk_horizon",
+        "fqe_kwargs",
         "bandit",
         "bandit_kwargs",
         "model_train_freq",

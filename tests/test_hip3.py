@@ -11,6 +11,7 @@ from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
 
@@ -206,3 +207,48 @@ def test_pool_metrics_are_logged_under_morl_baselines_keys(offline_hip3):
     logged = pd.read_csv(os.path.join(offline_hip3.run_dir, "offline", "progress.csv"))
     assert {"eval/hypervolume", "eval/eum", "eval/cardinality"} <= set(logged.columns)
     assert logged["eval/cardinality"].iloc[-1] == metrics["cardinality"]
+
+
+class ConstantPolicy:
+    def __init__(self, action: float) -> None:
+        self.action = action
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.full((len(observation), 1), self.action, dtype=np.float32), None
+
+
+def test_fitted_q_evaluation_recovers_known_values():
+    # One-step episodes with reward a: a constant policy's value is its action.
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(2000, 1)).astype(np.float32)
+    observations = np.zeros((2000, 1), dtype=np.float32)
+    data = as_offline_dataset(
+        {
+            "observations": observations,
+            "actions": actions,
+            "rewards": actions[:, 0],
+            "next_observations": observations,
+            "terminals": np.ones(2000, dtype=bool),
+        }
+    )
+    estimates = [fitted_q_evaluation(ConstantPolicy(a), data, n_steps=600, hidden_sizes=(32, 32), seed=0) for a in (0.6, -0.4)]
+    np.testing.assert_allclose(estimates, [0.6, -0.4], atol=0.1)
+
+
+def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
+    hip3 = HiP3(
+        "Hopper-v4", run_dir=offline_hip3.run_dir, **{**TINY_HIP3, "topk_method": "fqe", "fqe_kwargs": {"n_steps": 30}}
+    )
+    hip3.learn_offline(hopper_dataset)
+    assert all("fqe" in entry.info for entry in hip3.pool)
+    CountingWrapper.steps = 0
+    chosen, steps = hip3._select_online_policies(hip3._online_vec_env(CountingWrapper(gym.make("Hopper-v4"))))
+    assert steps == 0 and CountingWrapper.steps == 0
+    best = max(hip3.pool, key=lambda entry: entry.info["fqe"])
+    observations = hopper_dataset.observations[:5]
+    np.testing.assert_array_equal(
+        chosen[0].predict(observations, deterministic=True)[0],
+        best.load_model("cpu").predict(observations, deterministic=True)[0],
+    )
+    hip3.finetune(CountingWrapper(gym.make("Hopper-v4")), total_timesteps=120)
+    assert hip3.topk_steps == 0 and CountingWrapper.steps == 120

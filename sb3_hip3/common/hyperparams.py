@@ -48,6 +48,7 @@ PRESETS = ("paper", "mini", "smoke")
 #: Keys whose string values are parsed into dicts.
 KWARGS_KEYS = (
     "policy_kwargs",
+    "fqe_kwargs",
     "bandit_kwargs",
     "ensemble_kwargs",
     "mosaic_kwargs",
@@ -86,6 +87,7 @@ HIP3_KEYS = (
     "topk_method",
     "topk_rollouts",
     "topk_horizon",
+    "fqe_kwargs",
     "bandit",
     "bandit_kwargs",
     "model_train_freq",

@@ -32,13 +32,14 @@ from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
 from sb3_hip3.hip3.finetune import BanditCallback, HierarchicalSAC
+from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
 from sb3_hip3.mosaic import MOSAIC
 
 #: Table 6(a) offline model-rollout length per env family.
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
-TOPK_METHODS = ("online", "pareto", "model")
+TOPK_METHODS = ("online", "pareto", "model", "fqe")
 FORMAT = "sb3_hip3.HiP3/1"
 
 
@@ -53,10 +54,10 @@ class HiP3:
     is taken and an interrupted run resumes where it stopped. The offline stage never touches the real env.
 
     Online (:meth:`finetune`, lines 14-27): pick the top ``n_online_policies`` (by short real rollouts, counted in the
-    budget, or from the pool's own objectives), then at every real step a contextual bandit picks the acting policy,
-    which alone is updated by SAC on batches from D_E and D_M; every ``model_train_freq`` steps the ensemble is
-    retrained on D_E and k-step model rollouts, acted by the bandit's choice of policy per state, refill D_M. The
-    offline dataset is not used online.
+    budget; or, with no real step, from the pool's own objectives or by Fitted Q Evaluation on the dataset, computed
+    offline), then at every real step a contextual bandit picks the acting policy, which alone is updated by SAC on
+    batches from D_E and D_M; every ``model_train_freq`` steps the ensemble is retrained on D_E and k-step model
+    rollouts, acted by the bandit's choice of policy per state, refill D_M. The offline dataset is not used online.
 
     Step units: a *block* is ``block_steps`` steps of the model VecEnv, each stepping ``offline_rollout_batch_size``
     rollouts and doing one MOSAIC gradient step, so the offline stage does
@@ -101,6 +102,7 @@ class HiP3:
         topk_method: str = "online",
         topk_rollouts: int = 1,
         topk_horizon: int = 100,
+        fqe_kwargs: dict[str, Any] | None = None,
         bandit: str = "linucb",
         bandit_kwargs: dict[str, Any] | None = None,
         model_train_freq: int = 500,
@@ -141,11 +143,12 @@ class HiP3:
         self.offline_rollout_batch_size = offline_rollout_batch_size
         self.kappa, self.constraint_threshold = kappa, constraint_threshold
         self.n_model_eval_rollouts, self.model_eval_horizon = n_model_eval_rollouts, model_eval_horizon
-        self.policy_kwargs = policy_kwargs or {"net_arch": [256, 256]}
+        self.policy_kwargs = dict(policy_kwargs or {"net_arch": [256, 256]})
         self.mosaic_kwargs = dict(mosaic_kwargs or {})
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
         self.model_fit_kwargs = dict(model_fit_kwargs or {})
         self.topk_method, self.topk_rollouts, self.topk_horizon = topk_method, topk_rollouts, topk_horizon
+        self.fqe_kwargs = dict(fqe_kwargs or {})
         self.bandit_name, self.bandit_kwargs = bandit, dict(bandit_kwargs or {})
         self.model_train_freq, self.model_retain_epochs = model_train_freq, model_retain_epochs
         self.online_rollout_length, self.online_rollout_batch_size = online_rollout_length, online_rollout_batch_size
@@ -193,9 +196,20 @@ class HiP3:
         jobs = self._offline_jobs(vectors, dataset)
         records = self._run_jobs(jobs, progress_bar)
         self.pool = self._select_offline_policies(records)
+        if self.topk_method == "fqe":
+            self._score_pool_by_fqe(dataset)
         self.pool.save(os.path.join(self.run_dir, "pool.zip"))
         self._log_pool_metrics()
         return self
+
+    def _score_pool_by_fqe(self, dataset: OfflineDataset) -> None:
+        """For ``topk_method="fqe"``: each pool policy's value by Fitted Q Evaluation on the dataset (Table 10)."""
+        assert self.pool is not None
+        for entry in self.pool:
+            if "fqe" not in entry.info:
+                model = self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device)
+                kwargs = {"gamma": self.gamma, "seed": self.seed, **self.fqe_kwargs}
+                entry.info["fqe"] = fitted_q_evaluation(model, dataset, **kwargs)
 
     def normalized_pool_objectives(self) -> np.ndarray:
         """
@@ -452,6 +466,13 @@ class HiP3:
             chosen = self.pool.top_k(k).entries
         elif self.topk_method == "model":
             order = np.argsort(-self.pool.objectives[:, 0], kind="stable")[:k]
+            chosen = [self.pool[int(i)] for i in order]
+        elif self.topk_method == "fqe":
+            if any("fqe" not in entry.info for entry in self.pool):
+                raise ValueError(
+                    "topk_method='fqe' needs the pool's FQE scores: build it with learn_offline(topk_method='fqe')"
+                )
+            order = np.argsort([-entry.info["fqe"] for entry in self.pool], kind="stable")[:k]
             chosen = [self.pool[int(i)] for i in order]
         else:
             scores = []

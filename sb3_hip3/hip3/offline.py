@@ -11,6 +11,7 @@ MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resume
 ``learning_starts`` steps before training again.
 """
 
+import copy
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -118,11 +119,12 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     )
     progress = read_progress(job.job_dir)
     algorithm: type[SAC] = MOSAIC
-    kwargs = {"reference_vector": job.reference_vector, **job.mosaic_kwargs}
+    # A copy: SB3 writes into the policy_kwargs it is given, and the job's own arguments must stay as recorded.
+    kwargs = copy.deepcopy({"reference_vector": job.reference_vector, **job.mosaic_kwargs})
     if job.penalty_coef is not None:
         algorithm = SAC
         env.reward_fn = UncertaintyPenalty(job.penalty_coef)
-        kwargs = {key: value for key, value in job.mosaic_kwargs.items() if key not in MOSAIC_ONLY_ARGUMENTS}
+        kwargs = {key: value for key, value in kwargs.items() if key not in MOSAIC_ONLY_ARGUMENTS}
     if progress["blocks_done"] > 0:
         model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
