@@ -564,9 +564,10 @@ class HiP3:
 
     def save(self, path: str | os.PathLike) -> None:
         """
-        Write everything needed to act and to go on: config, ensemble, pool, fine-tuned policies, bandit, curves.
+        Write everything needed to act: config, ensemble, pool, fine-tuned policies, bandit, curves.
 
-        One zip, written atomically; the policies inside are SB3 zips.
+        One zip, written atomically; the policies inside are SB3 zips. The online stage's replay buffers and
+        temperatures are not kept: a later :meth:`finetune` starts again from the pool.
         """
         with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as archive:
             state = {
