@@ -162,7 +162,9 @@ class DynaCallback(BaseCallback):
     The Dyna loop as an SB3 callback for an off-policy learner whose replay buffer is a :class:`MixedReplayBuffer`.
 
     Every ``model_train_freq`` calls (real steps) it retrains the ensemble on D_E (unless ``train_model=False``) and
-    runs ``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states into D_M.
+    runs ``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states into D_M. A rollout that
+    terminates early restarts from a fresh D_E state for the remaining steps (the model env auto-resets), so every
+    step adds a full batch; MBPO instead drops terminated rollouts, which gives fewer, longer-horizon transitions.
 
     :param ensemble: the world model (fitted offline, or fitted here from the first real data).
     :param env_id: gymnasium id (or family) whose termination function the model env uses.

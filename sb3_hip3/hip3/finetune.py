@@ -39,6 +39,8 @@ class HierarchicalSAC(SAC):
     online critic) with their optimizers, and its own entropy temperature. All arms share the replay buffer, so every
     real transition serves every arm.
 
+    ``save`` (SB3's) writes the active arm only; :meth:`sb3_hip3.HiP3.save` keeps every arm.
+
     :param arm_models: the SB3 models whose policies become the arms (MOSAIC snapshots from the pool, or SACs).
     :param env: the online env (one env: the bandit decides per step).
     :param ent_coef_init: initial temperature of each arm; ``None`` takes a MOSAIC arm's learned alpha, rescaled from

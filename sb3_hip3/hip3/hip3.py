@@ -59,6 +59,9 @@ class HiP3:
     batches from D_E and D_M; every ``model_train_freq`` steps the ensemble is retrained on D_E and k-step model
     rollouts, acted by the bandit's choice of policy per state, refill D_M. The offline dataset is not used online.
 
+    Algorithm 1 line 5 lets D_M accumulate across the reference vectors; here each job keeps its own model-rollout
+    buffer, which is what makes the jobs independent and parallel.
+
     Step units: a *block* is ``block_steps`` steps of the model VecEnv, each stepping ``offline_rollout_batch_size``
     rollouts and doing one MOSAIC gradient step, so the offline stage does
     ``n_reference_vectors * (n_global_blocks + 2 n_local_blocks) * block_steps`` gradient steps (Table 6: 5 x (180K + 2
