@@ -494,6 +494,28 @@ def summary_table(runs: pd.DataFrame) -> pd.DataFrame:
     return grouped.agg(["mean", "std", "count"]).reset_index()
 
 
+def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
+    """Plain sentences: in which cells ``method`` has the best mean score, and by how much it wins or loses."""
+    lines = [f"## Where {method} wins and where it loses", ""]
+    cells = list(table.groupby(["env", "dataset", "task"]))
+    wins = 0
+    for (env, dataset, task), cell in cells:
+        ours, others = cell[cell["method"] == method], cell[cell["method"] != method]
+        if ours.empty or others.empty:
+            continue
+        best_other = others.loc[others["mean"].idxmax()]
+        margin = float(ours["mean"].iloc[0] - best_other["mean"])
+        wins += margin > 0
+        verdict = "wins" if margin > 0 else "loses"
+        lines.append(
+            f"- {env} {dataset}, {task} task: {method} {verdict} ({ours['mean'].iloc[0]:.1f} vs {best_other['method']} "
+            f"{best_other['mean']:.1f}, {margin:+.1f} points; n = {int(ours['count'].iloc[0])} seed(s))."
+        )
+    lines.insert(2, f"{method} has the best mean in {wins} of {len(cells)} cells.")
+    lines.insert(3, "")
+    return lines
+
+
 def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str | None, command: str | None = None) -> None:
     """``REPORT.md`` with the summary table (best mean per row in bold), the budgets, and a learning-curve PNG per cell."""
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
@@ -522,6 +544,7 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
                 text = f"{mean:.1f} ± {0.0 if np.isnan(std) else std:.1f} (n={count})"
                 entries.append(f"**{text}**" if mean == best and len(cell) > 1 else text)
             lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
+        lines += ["", *hip3_standing(table)]
         _plot_curves(layout, runs)
     env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
     preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))

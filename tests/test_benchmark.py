@@ -35,6 +35,7 @@ def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
     assert len(glob.glob(os.path.join(root, "jobs", "offline-*"))) == 2
     report = open(os.path.join(root, "REPORT.md")).read()
     assert "| Hopper-v4 | random | same |" in report and "**" in report and "online env steps" in report
+    assert "## Where hip3 wins and where it loses" in report and "hip3 has the best mean in" in report
     assert sorted(os.listdir(os.path.join(root, "curves"))) == ["hopper-random-novel.png", "hopper-random-same.png"]
 
     # A second run finds everything done and reruns nothing.
