@@ -13,7 +13,8 @@ paper: &paper
   batch_size: 256
   gamma: 0.99
   tau: 0.005
-  ent_coef: 'auto'                # Table 6's cap "max SAC alpha 1.0" has no SB3 counterpart, hence no key
+  ent_coef: 'auto'
+  max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.
@@ -88,13 +89,13 @@ mini:
   n_model_eval_rollouts: 20
   n_timesteps: 10000
   n_online_policies: 3
-  topk_horizon: 50                # 10 policies x 50 steps: 5% of the budget, as 100 x 100 is of the paper's
+  topk_horizon: 100               # 10 policies x 100 steps: 10% of the budget, as 100 x 100 is of the paper's
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
   eval_freq: 1000
-  n_eval_episodes: 5
+  n_eval_episodes: 10             # PROTOCOL.md
 
 # Seconds: tests. Offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps.
 smoke:

@@ -16,6 +16,7 @@ paper: &paper
   gamma: 0.99
   tau: 0.005
   ent_coef: 'auto'
+  max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   model_fit_kwargs: "dict(max_epochs=None)"
   model_eval_horizon: 100
@@ -77,13 +78,13 @@ mini:
   n_model_eval_rollouts: 20
   n_timesteps: 10000
   n_online_policies: 3
-  topk_horizon: 50
+  topk_horizon: 100
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
   eval_freq: 1000
-  n_eval_episodes: 5
+  n_eval_episodes: 10
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.

@@ -6,6 +6,9 @@
 # (jannerm/mbpo: examples/config/<env>/0.py, examples/development/base.py), with HiP3's online budget (Table 6(b),
 # 100 epochs x 1000 steps) instead of MBPO's 125 / 400 / 300 epochs. A novel-task id uses its base env's block.
 # `mini` / `smoke`: the budgets of hip3.yml's preset (the benchmark compares every method at equal budget).
+# `sb3_hip3.benchmark` gives MBPO hip3.yml's budget keys at every preset (gradient_steps, model_train_freq,
+# rollout_batch_size, model_retain_epochs, real_ratio), so its `paper` MBPO has HiP3's 15 / 20 updates per step, not
+# the 20 / 40 here; `mini`'s values here are those.
 
 paper: &paper
   n_timesteps: 100000
@@ -57,8 +60,9 @@ mini:
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
+  model_retain_epochs: 5
   eval_freq: 1000
-  n_eval_episodes: 5
+  n_eval_episodes: 10
 
 # hip3.yml's smoke budget (seconds, for tests): 300 real steps with 1 update each, 100 model rollouts every 100 steps.
 smoke:

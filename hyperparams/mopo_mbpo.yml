@@ -11,6 +11,8 @@
 # `paper`: the offline budget of hip3.yml's Table 6(a) (MOPO itself runs 1,000 epochs of 1,000 updates, each on about 50
 # new model rollouts: 50,000 every 1,000 updates) and mbpo.yml's online stage, which starts from the offline policy and
 # needs no warm-up. `mini` / `smoke`: the budgets of hip3.yml's preset.
+# The ensemble's uncertainty is MOPO's own, u = max_i ||sigma_i|| (`uncertainty='aleatoric'`), for which the
+# authors tuned lambda; HiP3's default ("total") is larger off the data and would make MOPO more pessimistic.
 
 paper: &paper
   n_timesteps: 100000
@@ -21,7 +23,7 @@ paper: &paper
   gamma: 0.99
   tau: 0.005
   ent_coef: 'auto'
-  ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
+  ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200), uncertainty='aleatoric')"
   model_fit_kwargs: "dict(max_epochs=None)"   # the offline fit and every online refit: early stopping, no epoch cap
 
   # ---- offline: MOPO
@@ -56,20 +58,21 @@ Walker2d-v4:
 mini:
   n_timesteps: 10000
   policy_kwargs: "dict(net_arch=[128, 128])"
-  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
   model_fit_kwargs: "dict(max_epochs=20)"
   offline_updates: 20000
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
+  model_retain_epochs: 5
   eval_freq: 1000
-  n_eval_episodes: 5
+  n_eval_episodes: 10
 
 # hip3.yml's smoke budget: offline 2 x (2 + 2 x 1) x 25 = 200 updates of 10 rollouts; online 300 real steps.
 smoke:
   n_timesteps: 300
   policy_kwargs: "dict(net_arch=[32, 32])"
-  ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
+  ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32), uncertainty='aleatoric')"
   model_fit_kwargs: "dict(max_epochs=5)"
   batch_size: 32
   offline_rollout_batch_size: 10

@@ -23,11 +23,13 @@ HalfCheetahNovel-v4:
 Walker2dNovel-v4:
   <<: *paper
 
-# The budgets of hip3.yml's presets, so every method gets the same number of real steps.
+# The budgets of hip3.yml's presets, so every method gets the same number of real steps and updates per step.
+# (`sb3_hip3.benchmark` reads only learning_starts from here; its SAC takes the rest from hip3.yml's preset.)
 mini:
   n_timesteps: 10000
   policy_kwargs: "dict(net_arch=[128, 128])"
   learning_starts: 1000
+  gradient_steps: 5
 
 smoke:
   n_timesteps: 300

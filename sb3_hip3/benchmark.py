@@ -4,8 +4,10 @@ The benchmark protocol (PROTOCOL.md) as a list of independent, resumable jobs on
     python -m sb3_hip3.benchmark --preset mini --data-dir ../shared/datasets --seeds 0 1 2 --jobs 2
 
 Jobs are (method, dataset, task, seed). Offline artifacts (datasets, ensembles, pools, MOPO policies) are computed once
-per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` and is
-never rerun; an interrupted benchmark started again goes on with what is missing. Results go to
+per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` with a
+hash of the settings it ran with and is never rerun while they stay the same; an interrupted benchmark started again
+goes on with what is missing, and a job whose settings changed (a YAML edit, :data:`RESULTS_REVISION`) runs again
+instead of mixing old and new numbers. Results go to
 ``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of the final normalized score
 per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve PNG per cell.
 
@@ -42,7 +44,8 @@ from tqdm.auto import tqdm
 import sb3_hip3  # noqa: F401  (registers the novel envs)
 from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
-from sb3_hip3.common.evaluation import EvaluationCallback
+from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
+from sb3_hip3.common.evaluation import EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.data import DATASET_KINDS, load_dataset, make_dataset
@@ -64,6 +67,9 @@ TRACKED_CELLS = (
 )
 TASKS = ("same", "novel")
 FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+#: Part of every offline and online job's settings hash: raised when a code change alters what those jobs compute, so
+#: that their finished results are recomputed rather than reported next to new ones.
+RESULTS_REVISION = 2
 RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
 #: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
@@ -119,10 +125,11 @@ class Job:
 
 @dataclass
 class Layout:
-    """Where a benchmark keeps its files, all under ``root`` (``<out>/<preset>``)."""
+    """Where a benchmark of preset ``preset`` keeps its files, all under ``root`` (``<out>/<preset>``)."""
 
     root: str
     data_dir: str | None
+    preset: str = "mini"
 
     def dataset_path(self, env_id: str, kind: str) -> str:
         name = f"{env_family(env_id)}-{kind}.npz"
@@ -137,7 +144,10 @@ class Layout:
         return os.path.join(self.artifacts(env_id, kind, seed), "ensemble.pt")
 
     def offline_dir(self, job: Job) -> str:
-        key = hashlib.sha1(json.dumps(offline_overrides(job), sort_keys=True).encode()).hexdigest()[:8]
+        """The offline artifacts of ``job``'s method, keyed by the offline settings (shared by its online jobs)."""
+        overrides = tuple((key, value) for key, value in job.overrides if key not in ONLINE_ONLY_KEYS)
+        offline_job = Job("offline", job.method, job.env_id, job.dataset, job.seed, overrides=overrides)
+        key = settings_hash(offline_job, self.preset)[:8]
         return os.path.join(self.artifacts(job.env_id, job.dataset, job.seed), f"{job.method}-{key}")
 
     def job_dir(self, job: Job) -> str:
@@ -146,10 +156,19 @@ class Layout:
 
 def is_done(job: Job, layout: Layout) -> bool:
     """
-    A job is done when it left ``done.json`` and, for the jobs that make shared artifacts, the artifact is still there
-    (results folders are committed without their large artifacts: a later run rebuilds those it needs).
+    A job is done when it left ``done.json`` with the settings hash it would run with now and, for the jobs that make
+    shared artifacts, the artifact is still there (results folders are committed without their large artifacts: a
+    later run rebuilds those it needs).
     """
-    if not os.path.exists(os.path.join(layout.job_dir(job), "done.json")):
+    path = os.path.join(layout.job_dir(job), "done.json")
+    if not os.path.exists(path):
+        return False
+    with open(path) as file:
+        try:
+            recorded = json.load(file).get("settings_hash")
+        except json.JSONDecodeError:
+            return False
+    if recorded != settings_hash(job, layout.preset):
         return False
     if job.kind == "dataset":
         return os.path.exists(layout.dataset_path(job.env_id, job.dataset))
@@ -161,8 +180,33 @@ def is_done(job: Job, layout: Layout) -> bool:
     return True
 
 
-def offline_overrides(job: Job) -> dict[str, Any]:
-    return {key: value for key, value in job.overrides if key not in ONLINE_ONLY_KEYS}
+def job_settings(job: Job, preset: str) -> dict[str, Any]:
+    """
+    Everything a job's result depends on besides the code: the resolved hyper-parameters it reads (HiP3's preset
+    with the job's overrides, and the method's own values), restricted to its stage.
+    """
+    if job.kind == "dataset":
+        return {"kind": job.kind, "env_id": job.env_id, "dataset": job.dataset, "preset": preset}
+    settings = preset_settings(job.env_id, preset, job.overrides)
+    if job.kind == "ensemble":
+        keys = ("ensemble_kwargs", "model_fit_kwargs")
+        return {"kind": job.kind, "seed": job.seed, **{key: settings[key] for key in keys}}
+    if job.kind == "offline":
+        settings = {key: value for key, value in settings.items() if key not in ONLINE_ONLY_KEYS}
+    extra: dict[str, Any] = {}
+    if job.method in ("sac", "mbpo"):
+        extra["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    if job.method == "mopo_mbpo":
+        extra["mopo"] = MOPO_CONFIGS.get((env_family(job.env_id), job.dataset))
+        extra["mopo_uncertainty"] = MOPO_UNCERTAINTY
+    if job.method == "ls_pool":
+        extra["penalties"] = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
+    return {"revision": RESULTS_REVISION, "job": asdict(job), "settings": settings, **extra}
+
+
+def settings_hash(job: Job, preset: str) -> str:
+    """SHA-1 of :func:`job_settings` (stored in ``done.json``; the offline one also names the artifact folder)."""
+    return hashlib.sha1(json.dumps(job_settings(job, preset), sort_keys=True, default=str).encode()).hexdigest()
 
 
 def preset_settings(env_id: str, preset: str, overrides: Iterable[tuple[str, Any]] = ()) -> dict[str, Any]:
@@ -250,6 +294,8 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
         raise ValueError(f"MOPO has no (horizon, penalty) for {key}: known are {sorted(MOPO_CONFIGS)}")
     horizon, penalty = MOPO_CONFIGS[key]
     ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device="cpu")
+    # The shared model, read with the uncertainty MOPO's lambdas were tuned for (the fit does not depend on it).
+    ensemble.uncertainty = MOPO_UNCERTAINTY
     n_envs = settings["offline_rollout_batch_size"]
     model_env = ModelEnvVecEnv(
         ensemble, dataset.observations, env_id=job.env_id, horizon=horizon, n_envs=n_envs, seed=job.seed
@@ -311,7 +357,11 @@ def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]
             model = MBPO.from_offline(mopo, env, ensemble, learning_starts=0, **mbpo_kwargs)
     model.set_logger(configure(log_dir, ["csv"]))
     evaluation = EvaluationCallback(
-        Monitor(gym.make(task_env)), job.env_id, settings["eval_freq"], settings["n_eval_episodes"]
+        Monitor(gym.make(task_env)),
+        job.env_id,
+        settings["eval_freq"],
+        settings["n_eval_episodes"],
+        eval_seed=evaluation_seed(job.seed),
     )
     model.learn(settings["n_timesteps"], callback=evaluation)
     return evaluation.records
@@ -347,7 +397,12 @@ def execute(job: Job, layout: Layout, preset: str) -> str:
         except Exception:
             traceback.print_exc()
             raise
-    result = {"job": asdict(job), "wall_s": time.perf_counter() - start, "records": records or []}
+    result = {
+        "job": asdict(job),
+        "settings_hash": settings_hash(job, preset),
+        "wall_s": time.perf_counter() - start,
+        "records": records or [],
+    }
     _write_json(os.path.join(job_dir, "done.json"), result)
     return job.name
 
@@ -415,7 +470,7 @@ def run_benchmark(
     if ablation is not None and ablation not in ABLATIONS:
         raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
-    layout = Layout(root, data_dir)
+    layout = Layout(root, data_dir, preset)
     if any(method in PEER_METHODS for method in methods):
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()
@@ -461,7 +516,9 @@ def collect_runs(layout: Layout) -> pd.DataFrame:
         with open(done) as file:
             result = json.load(file)
         job = result["job"]
-        if job["kind"] != "online":
+        # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report.
+        overrides = tuple((key, value) for key, value in job["overrides"])
+        if job["kind"] != "online" or not is_done(Job(**{**job, "overrides": overrides}), layout):
             continue
         method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
         for record in result["records"]:
@@ -494,24 +551,37 @@ def summary_table(runs: pd.DataFrame) -> pd.DataFrame:
     return grouped.agg(["mean", "std", "count"]).reset_index()
 
 
+def _mean_std(row: pd.Series) -> str:
+    """``mean ± std (n=k)``; a single seed has no spread to show."""
+    spread = "n/a" if row["count"] < 2 or np.isnan(row["std"]) else f"{row['std']:.1f}"
+    return f"{row['mean']:.1f} ± {spread} (n={int(row['count'])})"
+
+
 def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
-    """Plain sentences: in which cells ``method`` has the best mean score, and by how much it wins or loses."""
+    """
+    Plain sentences: in which cells ``method`` has the best mean score, by how much it wins or loses against the best
+    other method, and whether that margin is larger than the seeds' spread (sample std of both, added).
+    """
     lines = [f"## Where {method} wins and where it loses", ""]
     cells = list(table.groupby(["env", "dataset", "task"]))
-    wins = 0
+    wins = clear = 0
     for (env, dataset, task), cell in cells:
         ours, others = cell[cell["method"] == method], cell[cell["method"] != method]
         if ours.empty or others.empty:
             continue
-        best_other = others.loc[others["mean"].idxmax()]
-        margin = float(ours["mean"].iloc[0] - best_other["mean"])
+        mine, best_other = ours.iloc[0], others.loc[others["mean"].idxmax()]
+        margin = float(mine["mean"] - best_other["mean"])
+        spread = float(np.nan_to_num(mine["std"]) + np.nan_to_num(best_other["std"]))
+        resolved = min(mine["count"], best_other["count"]) >= 2 and abs(margin) > spread
         wins += margin > 0
+        clear += resolved and margin > 0
         verdict = "wins" if margin > 0 else "loses"
+        caveat = "" if resolved else "; within the seeds' spread, not a clear result"
         lines.append(
-            f"- {env} {dataset}, {task} task: {method} {verdict} ({ours['mean'].iloc[0]:.1f} vs {best_other['method']} "
-            f"{best_other['mean']:.1f}, {margin:+.1f} points; n = {int(ours['count'].iloc[0])} seed(s))."
+            f"- {env} {dataset}, {task} task: {method} {verdict} ({_mean_std(mine)} vs {best_other['method']} "
+            f"{_mean_std(best_other)}, {margin:+.1f} points{caveat})."
         )
-    lines.insert(2, f"{method} has the best mean in {wins} of {len(cells)} cells.")
+    lines.insert(2, f"{method} has the best mean in {wins} of {len(cells)} cells, by more than the seeds' spread in {clear}.")
     lines.insert(3, "")
     return lines
 
@@ -522,7 +592,7 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     if command:
         lines += [f"Command: `{command}`", ""]
     lines += [
-        "Final D4RL normalized score (mean ± std over seeds, n = seeds finished); best mean per row in bold.",
+        "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold.",
         "",
     ]
     if runs.empty:
@@ -540,9 +610,8 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
                 if row.empty:
                     entries.append("-")
                     continue
-                mean, std, count = row["mean"].iloc[0], row["std"].iloc[0], int(row["count"].iloc[0])
-                text = f"{mean:.1f} ± {0.0 if np.isnan(std) else std:.1f} (n={count})"
-                entries.append(f"**{text}**" if mean == best and len(cell) > 1 else text)
+                text = _mean_std(row.iloc[0])
+                entries.append(f"**{text}**" if row["mean"].iloc[0] == best and len(cell) > 1 else text)
             lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
         lines += ["", *hip3_standing(table)]
         _plot_curves(layout, runs)

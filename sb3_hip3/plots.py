@@ -130,7 +130,7 @@ def _draw_rays(axes: Any, points: np.ndarray, vectors: np.ndarray) -> None:
 
 
 def _curve_stats(curve: pd.DataFrame | CurveArrays, x: str, y: str, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Steps, mean and std over seeds (0 for a single seed) of one method's curve."""
+    """Steps, mean and sample std over seeds (0 for a single seed, as the report's tables) of one method's curve."""
     if isinstance(curve, pd.DataFrame):
         missing = [column for column in (x, y) if column not in curve.columns]
         if missing:
@@ -144,7 +144,7 @@ def _curve_stats(curve: pd.DataFrame | CurveArrays, x: str, y: str, name: str) -
         return (
             grouped.mean().index.to_numpy(dtype=np.float64),
             grouped.mean().to_numpy(dtype=np.float64),
-            grouped.std(ddof=0).to_numpy(dtype=np.float64),
+            grouped.std(ddof=1).fillna(0.0).to_numpy(dtype=np.float64),
         )
     if not isinstance(curve, tuple | list) or len(curve) != 2:
         raise ValueError(f"curve {name!r} must be a DataFrame or a (steps, values) pair, got {type(curve).__name__}")
@@ -156,7 +156,8 @@ def _curve_stats(curve: pd.DataFrame | CurveArrays, x: str, y: str, name: str) -
         raise ValueError(
             f"curve {name!r}: steps must be (T >= 1,) and values (T,) or (n_seeds, T), got {steps.shape} and {values.shape}"
         )
-    return steps, values.mean(axis=0), values.std(axis=0)
+    std = values.std(axis=0, ddof=1) if len(values) > 1 else np.zeros(len(steps))
+    return steps, values.mean(axis=0), std
 
 
 def plot_learning_curves(
@@ -168,7 +169,7 @@ def plot_learning_curves(
 ) -> Path:
     """
     One line per method: the mean over seeds against the online steps, with a ± one standard deviation band when
-    there are several seeds (population std over the seeds present at each step).
+    there are several seeds (sample std over the seeds present at each step).
 
     :param curves: method name -> its evaluations: a DataFrame with columns ``x``, ``y`` and optionally ``seed``
         (the benchmark's CSV rows), or a ``(steps, values)`` pair with values of shape (T,) or (n_seeds, T).

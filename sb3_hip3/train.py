@@ -31,7 +31,7 @@ from stable_baselines3.common.monitor import Monitor
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
 from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
-from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback
+from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
@@ -172,7 +172,9 @@ def _learn_online(
 
     online_env = args.online_env or args.env
     model.set_logger(configure(log_folder or folder, _log_formats(args.verbose)))
-    evaluation = EvaluationCallback(Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes)
+    evaluation = EvaluationCallback(
+        Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes, eval_seed=evaluation_seed(args.seed)
+    )
     model.learn(n_timesteps, callback=evaluation, progress_bar=args.verbose > 0)
     model.save(os.path.join(folder, f"{args.algo}.zip"))
     frame = write_evaluations(folder, online_env, evaluation.records)
@@ -257,7 +259,12 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     model.set_logger(configure(folder, _log_formats(args.verbose)))
     # The real env only measures the learning curve; MOSAIC itself learns from the model alone.
     evaluation = EvaluationCallback(
-        Monitor(gym.make(args.online_env or args.env)), args.env, eval_freq, n_eval_episodes, steps_per_call=rollout_batch_size
+        Monitor(gym.make(args.online_env or args.env)),
+        args.env,
+        eval_freq,
+        n_eval_episodes,
+        steps_per_call=rollout_batch_size,
+        eval_seed=evaluation_seed(args.seed),
     )
     model.learn(n_timesteps * rollout_batch_size, callback=evaluation, progress_bar=args.verbose > 0)
     model.save(os.path.join(folder, "mosaic.zip"))

@@ -9,6 +9,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_hip3.baselines import MBPO, MOPO, LinearScalarizationPool
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, ModelReplayBuffer
 
 SMALL_ENSEMBLE = {"n_models": 3, "n_elites": 2, "hidden_sizes": (32, 32), "device": "cpu"}
 
@@ -177,3 +178,43 @@ def test_linear_scalarization_pool(tmp_path):
     assert loaded.penalties == (0.0, 2.0)
     observations = dataset.observations[:10]
     np.testing.assert_array_equal(loaded.predict(observations)[0], pool.predict(observations)[0])
+
+
+def test_model_buffer_samples_only_its_retained_window():
+    buffer = ModelReplayBuffer(10, obs_dim=1, action_dim=1, device="cpu", seed=0)
+    values = np.arange(14, dtype=np.float32)[:, None]
+    for start in (0, 7):  # 14 transitions into 10 slots: 0..3 are overwritten
+        chunk = values[start : start + 7]
+        buffer.add_batch(chunk, chunk, chunk[:, 0], chunk, np.zeros(7, dtype=np.float32))
+    assert buffer.size() == 10
+    assert set(buffer.sample(500).observations[:, 0].tolist()) == set(range(4, 14))
+    buffer.retained = 3
+    assert buffer.size() == 3
+    assert set(buffer.sample(500).observations[:, 0].tolist()) == {11.0, 12.0, 13.0}
+
+
+def test_mbpo_model_buffer_follows_the_current_rollout_length():
+    # MBPO sizes D_M from the current k: 400 rollouts x k x 1 epoch (10 updates of 100 steps per epoch of 1000).
+    model = make_mbpo(rollout_schedule=(0, 2, 1, 3), model_retain_epochs=1)
+    callback = model._dyna_callback()
+    assert callback.model_buffer_capacity == 400 * 3 * 10
+    assert [callback.retained_transitions(k) for k in (1, 3)] == [4000, 12000]
+
+
+def test_pretrained_model_fills_the_model_buffer_before_its_first_update():
+    data = point_mass_dataset(1000, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=5)
+    sizes = {}
+    for initial_states in (None, 30):
+        model = make_mbpo(ensemble=ensemble, initial_rollout_states=initial_states, learning_starts=0, model_train_freq=1000)
+        model.learn(60)
+        sizes[initial_states] = model.replay_buffer.model_buffer.size()
+    # Without it D_M waits for the first model update (step 1000); with it, one batch of rollouts at 30 real states.
+    assert sizes == {None: 0, 30: 400}
+    offline = SAC("MlpPolicy", DummyVecEnv([PointMassEnv]), policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")
+    fine_tuned = MBPO.from_offline(offline, DummyVecEnv([PointMassEnv]), ensemble, termination_fn=never_terminates)
+    assert fine_tuned.initial_rollout_states == INITIAL_ROLLOUT_STATES
+    # The offline weights were trained in the offline normalizer's input space: online refits keep it.
+    assert fine_tuned.model_fit_kwargs["refit_normalizer"] is False

@@ -1,10 +1,12 @@
+import dataclasses
 import glob
+import json
 import os
 
 import pandas as pd
 import pytest
 
-from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, is_done, main, plan, run_benchmark
+from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, collect_runs, is_done, main, plan, run_benchmark, settings_hash
 
 CELL = [("Hopper-v4", "random")]
 
@@ -53,7 +55,7 @@ def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
 
 
 def test_ablation_variants_share_the_offline_pool(tmp_path):
-    layout = Layout(str(tmp_path), None)
+    layout = Layout(str(tmp_path), None, "smoke")
     stages = plan("smoke", CELL, ("same",), (0,), ("hip3",), "bandit", layout)
     offline = [job for job in stages[-2] if job.kind == "offline"]
     online = stages[-1]
@@ -72,11 +74,32 @@ def test_bad_arguments():
 
 
 def test_a_missing_artifact_makes_its_job_run_again(tmp_path):
-    layout = Layout(str(tmp_path), None)
+    layout = Layout(str(tmp_path), None, "smoke")
     job = Job("ensemble", "", "Hopper-v4", "random", 0)
     os.makedirs(layout.job_dir(job))
-    open(os.path.join(layout.job_dir(job), "done.json"), "w").write("{}")
+    with open(os.path.join(layout.job_dir(job), "done.json"), "w") as file:
+        json.dump({"settings_hash": settings_hash(job, "smoke")}, file)
     assert not is_done(job, layout)
     os.makedirs(os.path.dirname(layout.ensemble_path("Hopper-v4", "random", 0)))
     open(layout.ensemble_path("Hopper-v4", "random", 0), "w").write("model")
     assert is_done(job, layout)
+
+
+def test_a_job_of_other_settings_runs_again_and_leaves_the_report(tmp_path):
+    layout = Layout(str(tmp_path), None, "smoke")
+    job = Job("online", "sac", "Hopper-v4", "random", 0, "same")
+    record = {"online_steps": 300, "normalized_score": 1.0, "return": 20.0}
+    os.makedirs(layout.job_dir(job))
+    done = {"job": dataclasses.asdict(job), "settings_hash": settings_hash(job, "smoke"), "wall_s": 1.0, "records": [record]}
+    with open(os.path.join(layout.job_dir(job), "done.json"), "w") as file:
+        json.dump(done, file)
+    assert is_done(job, layout) and len(collect_runs(layout)) == 1
+    # The same job under other settings (here: another preset's hyper-parameters) is not the finished one.
+    assert settings_hash(job, "mini") != settings_hash(job, "smoke")
+    other = Layout(str(tmp_path), None, "mini")
+    assert not is_done(job, other) and collect_runs(other).empty
+    # The offline artifacts follow the offline settings: a bandit change shares the pool, a block change does not.
+    offline = Job("offline", "hip3", "Hopper-v4", "random", 0)
+    bandit = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("bandit", "ucb"),))
+    blocks = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("block_steps", 30),))
+    assert layout.offline_dir(bandit) == layout.offline_dir(offline) != layout.offline_dir(blocks)

@@ -7,10 +7,13 @@ import pandas as pd
 import pytest
 import torch
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
+from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_hip3.common.bandits import make_bandit
 from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hip3 import hip3 as hip3_module
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -242,8 +245,8 @@ def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
     hip3.learn_offline(hopper_dataset)
     assert all("fqe" in entry.info for entry in hip3.pool)
     CountingWrapper.steps = 0
-    chosen, steps = hip3._select_online_policies(hip3._online_vec_env(CountingWrapper(gym.make("Hopper-v4"))))
-    assert steps == 0 and CountingWrapper.steps == 0
+    chosen, steps, transitions = hip3._select_online_policies(hip3._online_vec_env(CountingWrapper(gym.make("Hopper-v4"))))
+    assert steps == 0 and CountingWrapper.steps == 0 and transitions == []
     best = max(hip3.pool, key=lambda entry: entry.info["fqe"])
     observations = hopper_dataset.observations[:5]
     np.testing.assert_array_equal(
@@ -252,3 +255,51 @@ def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
     )
     hip3.finetune(CountingWrapper(gym.make("Hopper-v4")), total_timesteps=120)
     assert hip3.topk_steps == 0 and CountingWrapper.steps == 120
+
+
+class TrainingStartProbe(BaseCallback):
+    """Records what the online learner holds when its training starts (after the other callbacks' starts)."""
+
+    def _on_training_start(self) -> None:
+        learner = self.model
+        self.real_transitions = learner.replay_buffer.size()
+        self.model_transitions = learner.replay_buffer.model_buffer.size()
+        self.optimizer_states = [len(arm.policy.actor.optimizer.state) for arm in learner.arms]
+        self.temperatures = [float(torch.exp(arm.log_ent_coef).item()) for arm in learner.arms]
+        self.first_actions = learner.replay_buffer.actions[: self.real_transitions, 0].copy()
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_online_stage_starts_from_the_top_k_steps_and_the_offline_model(offline_hip3, monkeypatch):
+    # TINY_HIP3's top-K uses about 80 real steps; lower the first-rollout threshold below that.
+    monkeypatch.setattr(hip3_module, "INITIAL_ROLLOUT_STATES", 10)
+    probe = TrainingStartProbe()
+    offline_hip3.max_ent_coef = 1e-3
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    finally:
+        offline_hip3.max_ent_coef = TINY_HIP3.get("max_ent_coef", 1.0)
+    # The selection's real steps are D_E's first transitions (their actions in SB3's [-1, 1] buffer units) ...
+    assert probe.real_transitions == offline_hip3.topk_steps > 0
+    assert np.all(np.abs(probe.first_actions) <= 1.0)
+    # ... and the offline model fills D_M from them before the first update: one batch of rollouts.
+    assert probe.model_transitions == TINY_HIP3["online_rollout_batch_size"]
+    # Each arm starts with fresh Adam moments and a temperature under the cap.
+    assert probe.optimizer_states == [0, 0]
+    assert all(temperature <= 1e-3 * (1 + 1e-5) for temperature in probe.temperatures)
+
+
+def test_deterministic_actions_break_ties_toward_the_best_ranked_policy(offline_hip3):
+    if not offline_hip3.arm_models:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150)
+    fresh = make_bandit("linucb", len(offline_hip3.arm_models), offline_hip3.observation_space.shape[0])
+    trained = offline_hip3.bandit
+    offline_hip3.bandit = fresh  # every arm ties before any update
+    try:
+        observations = np.random.default_rng(0).normal(size=(6, offline_hip3.observation_space.shape[0]))
+        expected = offline_hip3.arm_models[0].predict(observations.astype(np.float32), deterministic=True)[0]
+        np.testing.assert_array_equal(offline_hip3.predict(observations, deterministic=True)[0], expected)
+    finally:
+        offline_hip3.bandit = trained

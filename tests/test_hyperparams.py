@@ -9,6 +9,7 @@ from torch import nn
 from sb3_hip3.baselines import MBPO, LinearScalarizationPool
 from sb3_hip3.baselines.ls_pool import DEFAULT_PENALTIES
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
+from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
 from sb3_hip3.common import hyperparams as hp
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import HIP3_KEYS, PRESETS, base_env_id, load_hyperparams, parse_kwargs
@@ -122,7 +123,12 @@ def test_mbpo_paper_block_is_mbpos(env_id, updates_per_step):
         assert params["gradient_steps"] == updates_per_step
         assert (params["model_train_freq"], params["rollout_batch_size"]) == (250, 100_000)
         assert (params["real_ratio"], params["model_retain_epochs"]) == (0.05, 1)
-        assert params["ensemble_kwargs"] == {"n_models": 7, "n_elites": 5, "hidden_sizes": (200, 200, 200, 200)}
+        assert params["ensemble_kwargs"] == {
+            "n_models": 7,
+            "n_elites": 5,
+            "hidden_sizes": (200, 200, 200, 200),
+            **({"uncertainty": MOPO_UNCERTAINTY} if algo == "mopo_mbpo" else {}),
+        }
         assert params["n_timesteps"] == load_hyperparams("hip3", env_id)["n_timesteps"] == 100_000
     assert load_hyperparams("mbpo", env_id)["learning_starts"] == 5000
     # MOPO + MBPO starts online from the offline policy; MOPO's (h, lambda) come from MOPO_CONFIGS per dataset.
@@ -152,6 +158,9 @@ def test_baselines_get_hip3s_budget(env_id, preset):
         params = load_hyperparams(algo, env_id, preset)
         same = ("n_timesteps", "gradient_steps", "policy_kwargs", "ensemble_kwargs", "model_fit_kwargs", "batch_size")
         same += ("model_train_freq", "eval_freq", "n_eval_episodes")
+        if algo == "mopo_mbpo":
+            # The same model, whose uncertainty MOPO reads its own way (the one its lambdas were tuned for).
+            assert params["ensemble_kwargs"].pop("uncertainty") == MOPO_UNCERTAINTY
         assert {key: params[key] for key in same} == {key: hip3[key] for key in same}, algo
         assert params["rollout_batch_size"] == hip3["online_rollout_batch_size"]
     # MBPO's warm-up is sac.yml's, the from-scratch baseline's.

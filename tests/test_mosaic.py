@@ -214,3 +214,19 @@ def test_reference_vectors_trade_off_on_the_hopper_model(hopper_data, hopper_ens
     # Measured by model rollouts: the optimist collects more model reward, the pessimist stays where u is small.
     assert optimist[0] > pessimist[0] + 0.25
     assert pessimist[1] > optimist[1] + 0.05
+
+
+def test_entropy_coefficient_cap_holds_through_updates_and_load(tmp_path):
+    # ent_coef starts above the cap and the one-step task's entropy target pushes alpha up: the cap must bind.
+    model = make_mosaic(ent_coef="auto_2.0", max_ent_coef=0.5, target_entropy=5.0)
+    assert th.exp(model.log_ent_coef).item() == pytest.approx(0.5)
+    model.learn(200)
+    assert th.exp(model.log_ent_coef).item() <= 0.5 + 1e-6
+    uncapped = make_mosaic(ent_coef="auto_2.0", target_entropy=5.0)
+    uncapped.learn(200)
+    assert th.exp(uncapped.log_ent_coef).item() > 2.0
+    model.save(tmp_path / "capped.zip")
+    loaded = MOSAIC.load(tmp_path / "capped.zip", env=OneStepTradeoffEnv(), device="cpu")
+    assert loaded.max_ent_coef == 0.5
+    loaded.learn(200, reset_num_timesteps=False)
+    assert th.exp(loaded.log_ent_coef).item() <= 0.5 + 1e-6

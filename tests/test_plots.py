@@ -80,7 +80,7 @@ def test_learning_curve_stats():
     steps, mean, std = plots._curve_stats(frame, "online_steps", "normalized_score", "m")
     np.testing.assert_allclose(steps, [0, 10])
     np.testing.assert_allclose(mean, [2.0, 2.0])
-    np.testing.assert_allclose(std, [1.0, 0.0])
+    np.testing.assert_allclose(std, [np.sqrt(2.0), 0.0])
 
 
 @pytest.mark.parametrize(

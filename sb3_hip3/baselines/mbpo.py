@@ -8,7 +8,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
+from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.termination import TerminationFn
 
@@ -39,6 +39,9 @@ class MBPO(SAC):
     :param model_retain_epochs: epochs of model rollouts the model buffer keeps.
     :param real_ratio: share of real transitions per batch (MBPO: 0.05).
     :param model_fit_kwargs: keyword arguments of each :meth:`ProbabilisticEnsemble.fit`.
+    :param initial_rollout_states: fill the model buffer once the real buffer holds this many states instead of after
+        the first model update (only meaningful for a pre-trained ``ensemble``; :meth:`from_offline` sets
+        ``INITIAL_ROLLOUT_STATES``).
     The remaining parameters are SAC's; MBPO's own defaults are ``gradient_steps=20`` and ``learning_starts=5000``.
     """
 
@@ -57,6 +60,7 @@ class MBPO(SAC):
         model_retain_epochs: int = 1,
         real_ratio: float = 0.05,
         model_fit_kwargs: dict[str, Any] | None = None,
+        initial_rollout_states: int | None = None,
         gradient_steps: int = 20,
         learning_starts: int = 5000,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -86,6 +90,7 @@ class MBPO(SAC):
         self.real_ratio = real_ratio
         # MBPO refits its input normalizer on the whole real buffer at every model update.
         self.model_fit_kwargs = {"refit_normalizer": True, **(model_fit_kwargs or {})}
+        self.initial_rollout_states = initial_rollout_states
         self.ensemble = ensemble
         if _init_setup_model:
             self._setup_model()
@@ -114,6 +119,7 @@ class MBPO(SAC):
             rollout_batch_size=self.rollout_batch_size,
             model_retain_epochs=self.model_retain_epochs,
             fit_kwargs=self.model_fit_kwargs,
+            initial_rollout_states=self.initial_rollout_states,
             seed=self.seed,
         )
 
@@ -146,9 +152,13 @@ class MBPO(SAC):
         """
         MBPO fine-tuning that starts from an offline-trained SAC (e.g. MOPO) and its world model (MOPO + MBPO).
 
-        The actor, critics and temperature are copied from ``offline_model``; the ensemble keeps training online.
+        The actor, critics and temperature are copied from ``offline_model``; the ensemble keeps training online. By
+        default the model buffer is filled once 250 real states are in (the model is already fitted) and the online
+        refits keep the ensemble's offline input normalizer, in whose space its weights were trained.
         """
         kwargs.setdefault("policy_kwargs", offline_model.policy_kwargs)
+        kwargs.setdefault("initial_rollout_states", INITIAL_ROLLOUT_STATES)
+        kwargs["model_fit_kwargs"] = {"refit_normalizer": False, **(kwargs.get("model_fit_kwargs") or {})}
         model = cls(type(offline_model.policy), env, ensemble=ensemble, **kwargs)
         model.policy.load_state_dict(offline_model.policy.state_dict())
         if offline_model.log_ent_coef is not None and model.log_ent_coef is not None:

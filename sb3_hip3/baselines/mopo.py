@@ -22,13 +22,17 @@ MOPO_CONFIGS: dict[tuple[str, str], tuple[int, float]] = {
     ("walker2d", "medium-replay"): (1, 1.0),
     ("walker2d", "medium-expert"): (1, 2.0),
 }
+#: The ensemble uncertainty those lambdas were tuned for: MOPO's max_i ||sigma_i|| (``penalty_learned_var``), the
+#: ``ProbabilisticEnsemble(uncertainty="aleatoric")`` measure; HiP3's default "total" is larger off the data.
+MOPO_UNCERTAINTY = "aleatoric"
 
 
 class MOPO(SAC):
     """
     SAC on a :class:`~sb3_hip3.dynamics.model_env.ModelEnvVecEnv` whose reward becomes ``r_hat - penalty_coef * u``.
 
-    The rollout length h is the model env's ``horizon``; :data:`MOPO_CONFIGS` has MOPO's (h, lambda) per dataset.
+    The rollout length h is the model env's ``horizon``; :data:`MOPO_CONFIGS` has MOPO's (h, lambda) per dataset, which
+    fit u as MOPO measures it: build the model env on an ensemble with ``uncertainty=MOPO_UNCERTAINTY``.
     The offline dataset enters through the model env's start states; MOPO's 5 % of real transitions per batch are not
     mixed in here (the same choice as HiP3's MOSAIC, which learns from model rollouts alone).
 

@@ -13,6 +13,13 @@ from sb3_hip3.common.scores import normalized_score
 
 #: The columns of an evaluation record (``evaluations.csv``).
 EVALUATION_COLUMNS = ("online_steps", "return", "return_std", "normalized_score")
+#: Offset between a run's seed and the seed of its evaluation episodes, so that they differ from the training env's.
+EVAL_SEED_OFFSET = 10_000
+
+
+def evaluation_seed(seed: int | None) -> int | None:
+    """The evaluation episodes' seed of a run seeded ``seed`` (the same for every method run with that seed)."""
+    return None if seed is None else seed + EVAL_SEED_OFFSET
 
 
 class EvaluationCallback(BaseCallback):
@@ -31,6 +38,8 @@ class EvaluationCallback(BaseCallback):
     :param step_offset: real steps spent before this learner started (e.g. HiP3's top-K rollouts), added to its
         ``num_timesteps`` so that ``online_steps`` counts the whole budget.
     :param steps_per_call: learner timesteps per ``online_steps`` unit (a model VecEnv's n_envs, for MOSAIC).
+    :param eval_seed: when given, the eval env is reseeded with it before every evaluation, so every evaluation (and
+        every method evaluated with the same seed) plays the same start states; ``None`` keeps the env's own RNG.
     """
 
     def __init__(
@@ -42,6 +51,7 @@ class EvaluationCallback(BaseCallback):
         policy: PolicyPredictor | None = None,
         step_offset: int = 0,
         steps_per_call: int = 1,
+        eval_seed: int | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -52,6 +62,7 @@ class EvaluationCallback(BaseCallback):
         self.policy = policy
         self.step_offset = step_offset
         self.steps_per_call = steps_per_call
+        self.eval_seed = eval_seed
         self.records: list[dict[str, Any]] = []
 
     @property
@@ -61,6 +72,9 @@ class EvaluationCallback(BaseCallback):
     def evaluate(self) -> dict[str, Any]:
         start = time.perf_counter()
         policy = self.policy if self.policy is not None else self.model
+        if self.eval_seed is not None:
+            # evaluate_policy's own reset then continues from this seeded RNG state: the same episodes every time.
+            self.eval_env.reset(seed=self.eval_seed)
         returns, _ = evaluate_policy(
             policy, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )

@@ -101,6 +101,7 @@ HIP3_KEYS = (
     "tau",
     "gradient_steps",
     "ent_coef",
+    "max_ent_coef",
     "ensemble_kwargs",
     "eval_freq",
     "n_eval_episodes",
@@ -131,6 +132,7 @@ MOSAIC_KEYS = (
     "uncertainty_key",
     "reward_bounds",
     "similarity",
+    "max_ent_coef",
     "learning_rate",
     "buffer_size",
     "learning_starts",
@@ -175,6 +177,7 @@ MBPO_MODEL_KEYS = (
     "model_retain_epochs",
     "real_ratio",
     "model_fit_kwargs",
+    "initial_rollout_states",
 )
 
 #: MBPO's keys: its own and SAC's, less ``replay_buffer_class`` (MBPO's is always its mixed real / model buffer).

@@ -28,11 +28,19 @@ from sb3_hip3.dynamics.termination import TerminationFn
 ActionFn = Callable[[np.ndarray], np.ndarray]
 
 
+#: Real states after which a Dyna loop with an offline-fitted model makes its first rollouts (``initial_rollout_states``).
+INITIAL_ROLLOUT_STATES = 250
+
+
 class ModelReplayBuffer:
     """
     D_M: a ring buffer of model transitions, filled in large batches and sampled as SB3 ``ReplayBufferSamples``.
 
-    :param capacity: transitions kept; the oldest are overwritten (MBPO keeps ``model_retain_epochs`` epochs).
+    Only the newest ``retained`` transitions are sampled (default: all of ``capacity``): MBPO sizes its model pool
+    from the *current* rollout length, so a Dyna loop whose length grows allocates for the largest one and narrows
+    the window while rollouts are short.
+
+    :param capacity: transitions stored; the oldest are overwritten.
     :param obs_dim: observation size.
     :param action_dim: action size.
     :param device: where sampled tensors go.
@@ -53,10 +61,12 @@ class ModelReplayBuffer:
         self.dones = np.zeros(capacity, dtype=np.float32)
         self.pos = 0
         self.full = False
+        self.retained = capacity
         self.rng = np.random.default_rng(seed)
 
     def size(self) -> int:
-        return self.capacity if self.full else self.pos
+        """Transitions that can be sampled: the newest ``retained`` of those stored."""
+        return min(self.capacity if self.full else self.pos, self.retained)
 
     def add_batch(
         self,
@@ -82,7 +92,8 @@ class ModelReplayBuffer:
         self.pos = int((self.pos + n) % self.capacity)
 
     def sample(self, batch_size: int) -> ReplayBufferSamples:
-        indices = self.rng.integers(self.size(), size=batch_size)
+        # Counted back from the newest entry, so the window holds the most recent rollouts.
+        indices = (self.pos - 1 - self.rng.integers(self.size(), size=batch_size)) % self.capacity
         to_torch = lambda array: th.as_tensor(array, device=self.device)  # noqa: E731
         return ReplayBufferSamples(
             to_torch(self.observations[indices]),
@@ -181,6 +192,9 @@ class DynaCallback(BaseCallback):
     :param train_model: retrain the ensemble on D_E (HiP3 and MBPO do, a frozen-model variant does not).
     :param fit_kwargs: keyword arguments of :meth:`ProbabilisticEnsemble.fit` for the retraining (e.g. ``max_epochs``).
     :param min_real_transitions: no model update before D_E holds this many transitions.
+    :param initial_rollout_states: fill D_M, without retraining, as soon as D_E holds this many states instead of
+        waiting ``model_train_freq`` steps with all-real batches; for a model already fitted offline (HiP3,
+        MOPO + MBPO). ``None`` (MBPO from scratch): the first rollouts follow the first model update.
     :param seed: seed of the model rollouts.
     """
 
@@ -200,6 +214,7 @@ class DynaCallback(BaseCallback):
         train_model: bool = True,
         fit_kwargs: dict[str, Any] | None = None,
         min_real_transitions: int = 2,
+        initial_rollout_states: int | None = None,
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
@@ -219,9 +234,10 @@ class DynaCallback(BaseCallback):
         self.train_model = train_model
         self.fit_kwargs = dict(fit_kwargs or {})
         self.min_real_transitions = min_real_transitions
+        self.initial_rollout_states = initial_rollout_states
         self.seed = seed
-        rollouts_per_epoch = max(1, epoch_length // model_train_freq)
-        self.model_buffer_capacity = rollout_batch_size * rollout_length * model_retain_epochs * rollouts_per_epoch
+        self.model_retain_epochs = model_retain_epochs
+        self.model_buffer_capacity = self.retained_transitions(rollout_length)
         self.model_buffer: ModelReplayBuffer | None = None
         self.model_env: ModelEnvVecEnv | None = None
         self.n_model_updates = 0
@@ -252,6 +268,11 @@ class DynaCallback(BaseCallback):
             seed=self.seed,
         )
 
+    def retained_transitions(self, rollout_length: int) -> int:
+        """D_M's size at rollout length k: ``model_retain_epochs`` epochs of rollouts (MBPO's pool size)."""
+        rollouts_per_epoch = max(1, self.epoch_length // self.model_train_freq)
+        return self.rollout_batch_size * rollout_length * self.model_retain_epochs * rollouts_per_epoch
+
     def current_rollout_length(self) -> int:
         """k at the current real step: MBPO's linear schedule over epochs, or the fixed ``rollout_length``."""
         if self.rollout_schedule is None:
@@ -265,8 +286,21 @@ class DynaCallback(BaseCallback):
         actions, _ = self.model.predict(observations, deterministic=False)
         return actions
 
+    def _on_training_start(self) -> None:
+        self._maybe_initial_rollout()
+
+    def _maybe_initial_rollout(self) -> None:
+        assert self.model_buffer is not None
+        if self.initial_rollout_states is None or self.model_buffer.size() > 0:
+            return
+        if self.real_buffer.size() >= max(self.initial_rollout_states, self.min_real_transitions):
+            self.rollout()
+
     def _on_step(self) -> bool:
-        if self.num_timesteps % self.model_train_freq != 0 or self.real_buffer.size() < self.min_real_transitions:
+        if self.real_buffer.size() < self.min_real_transitions:
+            return True
+        if self.num_timesteps % self.model_train_freq != 0:
+            self._maybe_initial_rollout()
             return True
         if self.train_model:
             metrics = self.ensemble.fit(self.real_buffer.transitions(), **self.fit_kwargs)
@@ -282,6 +316,7 @@ class DynaCallback(BaseCallback):
         action_fn = self.action_fn or self._policy_actions
         rollout_length = self.current_rollout_length()
         self.model_env.horizon = rollout_length
+        self.model_buffer.retained = self.retained_transitions(rollout_length)
         observations = np.asarray(self.model_env.reset())
         uncertainties = []
         for _ in range(rollout_length):

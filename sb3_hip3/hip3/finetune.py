@@ -20,6 +20,7 @@ from stable_baselines3.common.type_aliases import GymEnv, TrainFreq, TrainFreque
 from stable_baselines3.common.utils import get_parameters_by_name
 
 from sb3_hip3.common.bandits import BaseBandit
+from sb3_hip3.common.temperature import cap_entropy_coefficient
 
 
 @dataclass
@@ -37,7 +38,9 @@ class HierarchicalSAC(SAC):
 
     Each arm keeps its actor, its critic pair (the offline ``Q_r`` critic of a MOSAIC policy is the warm start of the
     online critic) with their optimizers, and its own entropy temperature. All arms share the replay buffer, so every
-    real transition serves every arm.
+    real transition serves every arm. The optimizers start with empty Adam moments: the offline ones were measured
+    on another objective (MOSAIC's actor sees ``Q_r`` divided by the reward range), and carried over they would
+    scale the first online steps by that ratio.
 
     ``save`` (SB3's) writes the active arm only; :meth:`sb3_hip3.HiP3.save` keeps every arm.
 
@@ -45,6 +48,8 @@ class HierarchicalSAC(SAC):
     :param env: the online env (one env: the bandit decides per step).
     :param ent_coef_init: initial temperature of each arm; ``None`` takes a MOSAIC arm's learned alpha, rescaled from
         its reward-range units back to reward units.
+    :param max_ent_coef: upper bound on every arm's temperature (Table 6: 1.0), the initial one included; ``None``:
+        unbounded.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...).
     """
 
@@ -53,6 +58,7 @@ class HierarchicalSAC(SAC):
         arm_models: Sequence[Any],
         env: GymEnv,
         ent_coef_init: float | None = None,
+        max_ent_coef: float | None = None,
         **kwargs: Any,
     ) -> None:
         if len(arm_models) == 0:
@@ -62,19 +68,25 @@ class HierarchicalSAC(SAC):
         super().__init__(type(first.policy), env, **kwargs)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
+        self.max_ent_coef = max_ent_coef
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
         self.active_arm = 0
         self.select_arm(0)
 
     def _make_arm(self, model: Any, ent_coef_init: float | None) -> Arm:
         policy = model.policy.to(self.device)
+        for optimizer in (policy.actor.optimizer, policy.critic.optimizer):
+            optimizer.state.clear()
         if ent_coef_init is None:
             log_alpha = getattr(model, "log_ent_coef", None)
             alpha = 1.0 if log_alpha is None else float(th.exp(log_alpha.detach()).item())
             scale = model.reward_scale() if hasattr(model, "reward_scale") else 1.0
             ent_coef_init = alpha * scale
         log_ent_coef = th.log(th.ones(1, device=self.device) * ent_coef_init).requires_grad_(True)
-        return Arm(policy, log_ent_coef, th.optim.Adam([log_ent_coef], lr=self.lr_schedule(1)))
+        optimizer = th.optim.Adam([log_ent_coef], lr=self.lr_schedule(1))
+        if self.max_ent_coef is not None:
+            cap_entropy_coefficient(optimizer, log_ent_coef, self.max_ent_coef)
+        return Arm(policy, log_ent_coef, optimizer)
 
     def select_arm(self, arm: int) -> None:
         """Make arm ``arm`` the policy that acts at the next step and that the next ``train`` updates."""

@@ -24,12 +24,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
 from sb3_hip3.common.bandits import BaseBandit, make_bandit
-from sb3_hip3.common.evaluation import EvaluationCallback
+from sb3_hip3.common.evaluation import EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
-from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
+from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
 from sb3_hip3.hip3.finetune import BanditCallback, HierarchicalSAC
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
@@ -40,6 +40,8 @@ from sb3_hip3.mosaic import MOSAIC
 #: Table 6(a) offline model-rollout length per env family.
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
+#: One real step as SB3's ``ReplayBuffer.add`` takes it: obs, next_obs, action, reward, done, infos.
+Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]
 FORMAT = "sb3_hip3.HiP3/1"
 
 
@@ -74,6 +76,8 @@ class HiP3:
         1 runs them in this process.
     :param ent_coef: the online SAC temperature, always tuned: ``"auto"`` starts each policy at its offline MOSAIC
         alpha (in reward units), ``"auto_<x>"`` at x.
+    :param max_ent_coef: Table 6's "Max SAC alpha": upper bound on the tuned temperature, offline (MOSAIC, in its
+        normalized-reward units) and online; ``None``: unbounded.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -119,6 +123,7 @@ class HiP3:
         tau: float = 0.005,
         gradient_steps: int = 15,
         ent_coef: str = "auto",
+        max_ent_coef: float | None = 1.0,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -157,7 +162,7 @@ class HiP3:
         self.online_rollout_length, self.online_rollout_batch_size = online_rollout_length, online_rollout_batch_size
         self.real_ratio = real_ratio
         self.learning_rate, self.batch_size, self.gamma, self.tau = learning_rate, batch_size, gamma, tau
-        self.gradient_steps, self.ent_coef = gradient_steps, ent_coef
+        self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self.run_dir = run_dir or tempfile.mkdtemp(prefix="hip3-")
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -280,6 +285,7 @@ class HiP3:
             "gamma": self.gamma,
             "tau": self.tau,
             "policy_kwargs": self.policy_kwargs,
+            "max_ent_coef": self.max_ent_coef,
             **self.mosaic_kwargs,
         }
         jobs = []
@@ -414,13 +420,17 @@ class HiP3:
         # The Dyna loop retrains the model on this task's data: each fine-tuning starts from the offline model.
         online_ensemble = copy_ensemble(self.ensemble)
 
-        self.arm_models, self.topk_steps = self._select_online_policies(venv)  # line 15
+        self.arm_models, self.topk_steps, topk_transitions = self._select_online_policies(venv)  # line 15
         if self.topk_steps >= total_timesteps:
             raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
         obs_dim = int(np.prod(self.observation_space.shape))
         bandit_kwargs = {"seed": self.seed, **self.bandit_kwargs}
         self.bandit = make_bandit(self.bandit_name, len(self.arm_models), obs_dim, **bandit_kwargs)  # line 16
         learner = self._make_learner(venv, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
+        # The selection's real steps were paid for from the budget: they are D_E's first transitions.
+        assert learner.replay_buffer is not None
+        for obs, next_obs, action, reward, done, infos in topk_transitions:
+            learner.replay_buffer.add(obs, next_obs, learner.policy.scale_action(action), reward, done, infos)
         bandit_callback = BanditCallback(self.bandit)
         dyna_callback = DynaCallback(  # lines 18-21
             online_ensemble,
@@ -431,10 +441,18 @@ class HiP3:
             model_retain_epochs=self.model_retain_epochs,
             action_fn=lambda observations: self._hierarchical_actions(observations, deterministic=False),
             fit_kwargs=self.model_fit_kwargs,
+            # The offline model needs no first fit: roll it out from the first real states (Alg. 1 lines 18-21 at t=0).
+            initial_rollout_states=INITIAL_ROLLOUT_STATES,
             seed=self.seed,
         )
         evaluation = EvaluationCallback(
-            eval_env, self.env_id, self.eval_freq, self.n_eval_episodes, policy=self, step_offset=self.topk_steps
+            eval_env,
+            self.env_id,
+            self.eval_freq,
+            self.n_eval_episodes,
+            policy=self,
+            step_offset=self.topk_steps,
+            eval_seed=evaluation_seed(self.seed),
         )
         callbacks = [bandit_callback, dyna_callback, evaluation] + ([callback] if callback is not None else [])
         learner.learn(total_timesteps - self.topk_steps, callback=CallbackList(callbacks), progress_bar=progress_bar)
@@ -461,10 +479,14 @@ class HiP3:
             )
         return env
 
-    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int]:
-        """Line 15: top ``n_online_policies`` of the pool; returns the models and the real steps it used."""
+    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int, list[Transition]]:
+        """
+        Line 15: top ``n_online_policies`` of the pool.
+
+        :return: the models, the real steps the selection used and the real transitions it saw.
+        """
         assert self.pool is not None
-        k, steps = self.n_online_policies, 0
+        k, steps, transitions = self.n_online_policies, 0, []
         if self.topk_method == "pareto":
             chosen = self.pool.top_k(k).entries
         elif self.topk_method == "model":
@@ -482,34 +504,45 @@ class HiP3:
             for entry in self.pool:
                 # Not entry.load_model: caching all pool models would keep every one of them in memory.
                 model = self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device)
-                score, used = self._short_rollouts(model, venv)
+                score, seen = self._short_rollouts(model, venv)
                 scores.append(score)
-                steps += used
+                steps += len(seen)
+                transitions += seen
             chosen = [self.pool[int(i)] for i in np.argsort(-np.asarray(scores), kind="stable")[:k]]
         # Fresh copies: fine-tuning must not change the pool's own snapshots.
-        return [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen], steps
+        models = [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen]
+        return models, steps, transitions
 
-    def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, int]:
-        """Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and the steps used."""
-        returns, steps = [], 0
+    def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, list[Transition]]:
+        """
+        Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and their transitions.
+
+        A transition is SB3's ``ReplayBuffer.add`` arguments with the env's (unscaled) action; a done step's next
+        observation is the terminal one, and an episode cut at the horizon is not marked done.
+        """
+        returns, transitions = [], []
         for _ in range(self.topk_rollouts):
             obs, total = np.asarray(venv.reset()), 0.0
             for _ in range(self.topk_horizon):
                 action, _ = model.predict(obs, deterministic=True)
-                next_obs, reward, done, _ = venv.step(action)
+                next_obs, reward, done, infos = venv.step(action)
+                real_next_obs = np.asarray(next_obs).copy()
+                if done[0]:
+                    real_next_obs[0] = infos[0]["terminal_observation"]
+                transitions.append((obs, real_next_obs, np.asarray(action), reward, done, infos))
                 obs = np.asarray(next_obs)
                 total += float(reward[0])
-                steps += 1
                 if done[0]:
                     break
             returns.append(total)
-        return float(np.mean(returns)), steps
+        return float(np.mean(returns)), transitions
 
     def _make_learner(self, venv: DummyVecEnv, total_timesteps: int, log_dir: str) -> HierarchicalSAC:
         learner = HierarchicalSAC(
             self.arm_models,
             venv,
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
+            max_ent_coef=self.max_ent_coef,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             learning_starts=0,
@@ -535,8 +568,12 @@ class HiP3:
         assert self.bandit is not None
         observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
         probabilities = np.atleast_2d(self.bandit.probabilities(observations))
-        # Random tie-breaking, as the bandit's own select(): before any update all arms tie.
-        arms = (probabilities + 1e-12 * self._tie_breaker.random(probabilities.shape)).argmax(axis=1)
+        if deterministic:
+            # Ties (all arms, before any bandit update) go to the best-ranked top-K policy, arm 0.
+            arms = probabilities.argmax(axis=1)
+        else:
+            # Random tie-breaking, as the bandit's own select().
+            arms = (probabilities + 1e-12 * self._tie_breaker.random(probabilities.shape)).argmax(axis=1)
         actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
         for arm in np.unique(arms).tolist():
             rows = arms == arm

@@ -29,7 +29,15 @@ from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
 
 #: MOSAIC's own constructor arguments, which a SAC job (``penalty_coef`` set) leaves out.
-MOSAIC_ONLY_ARGUMENTS = ("reference_vector", "constraint_threshold", "kappa", "uncertainty_key", "reward_bounds", "similarity")
+MOSAIC_ONLY_ARGUMENTS = (
+    "reference_vector",
+    "constraint_threshold",
+    "kappa",
+    "uncertainty_key",
+    "reward_bounds",
+    "similarity",
+    "max_ent_coef",
+)
 
 PROGRESS_FILE = "progress.json"
 

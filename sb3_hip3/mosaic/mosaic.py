@@ -15,6 +15,7 @@ from stable_baselines3.sac import SAC
 from torch.nn import functional as F
 
 from sb3_hip3.common.mgda import min_norm_weights_from_gram
+from sb3_hip3.common.temperature import cap_entropy_coefficient
 from sb3_hip3.mosaic.buffers import MultiObjectiveReplayBuffer, MultiObjectiveReplayBufferSamples
 from sb3_hip3.mosaic.policies import MlpPolicy, MOSAICPolicy
 
@@ -129,6 +130,8 @@ class MOSAIC(SAC):
     :param uncertainty_key: info key of the uncertainty u.
     :param reward_bounds: ``(r_min, r_max)`` of r_hat per step; ``None`` tracks the range seen in the replay buffer.
     :param similarity: ``"cosine"`` (paper) or ``"kl"`` (P3), see :func:`alignment`.
+    :param max_ent_coef: upper bound on the tuned alpha (Table 6: 1.0; alpha is in normalized-reward units here);
+        ``None``: unbounded, as SB3's SAC.
     The remaining parameters are SAC's, with the same defaults.
     """
 
@@ -146,6 +149,7 @@ class MOSAIC(SAC):
         uncertainty_key: str = "uncertainty",
         reward_bounds: tuple[float, float] | None = None,
         similarity: str = "cosine",
+        max_ent_coef: float | None = None,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -220,6 +224,7 @@ class MOSAIC(SAC):
         self.uncertainty_key = uncertainty_key
         self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
         self.similarity = similarity
+        self.max_ent_coef = max_ent_coef
         self.tracked_reward_bounds = (0.0, 1.0)
         self._has_tracked_bounds = False
         if _init_setup_model:
@@ -231,6 +236,8 @@ class MOSAIC(SAC):
             raise ValueError(f"MOSAIC needs a Box action space, got {self.action_space}")
         self.batch_norm_stats_u = get_parameters_by_name(self.critic_u, ["running_"])
         self.batch_norm_stats_u_target = get_parameters_by_name(self.critic_u_target, ["running_"])
+        if self.max_ent_coef is not None and self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            cap_entropy_coefficient(self.ent_coef_optimizer, self.log_ent_coef, self.max_ent_coef)
 
     def _create_aliases(self) -> None:
         super()._create_aliases()

@@ -22,6 +22,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from sb3_hip3.common.evaluation import evaluation_seed
+
 #: The algorithms the worker runs (benchmark methods ``d3rlpy_calql`` and ``d3rlpy_iql``).
 D3RLPY_ALGOS = ("calql", "iql")
 D3RLPY_REQUIREMENT = "d3rlpy==2.8.*"
@@ -226,6 +228,7 @@ def run_d3rlpy(
         *("--env-id", env_id, "--task-env-id", task_env_id),
         *("--offline-steps", str(offline_steps), "--online-steps", str(online_steps)),
         *("--eval-freq", str(eval_freq), "--n-eval-episodes", str(n_eval_episodes), "--seed", str(seed)),
+        *("--eval-seed", str(evaluation_seed(seed))),
         *("--updates-per-step", str(updates_per_step), "--out-csv", str(out_csv.resolve())),
         *("--log-dir", str((out_csv.parent / "d3rlpy_logs").resolve())),
     ]

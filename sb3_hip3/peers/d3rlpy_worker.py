@@ -198,8 +198,15 @@ def make_env(env_id: str) -> gym.Env:
     return gym.make(env_id)
 
 
-def evaluate(act: Callable[[np.ndarray], np.ndarray], env: gym.Env, n_episodes: int) -> list[float]:
-    """Undiscounted returns of ``n_episodes`` episodes of ``act`` (observation -> action) on ``env``."""
+def evaluate(act: Callable[[np.ndarray], np.ndarray], env: gym.Env, n_episodes: int, seed: int | None = None) -> list[float]:
+    """
+    Undiscounted returns of ``n_episodes`` episodes of ``act`` (observation -> action) on ``env``.
+
+    With ``seed``, the env is reseeded first and the episodes start from the same states as sb3_hip3's
+    ``EvaluationCallback`` with that ``eval_seed`` (a seeded reset, then one plain reset per episode).
+    """
+    if seed is not None:
+        env.reset(seed=seed)
     returns = []
     for _ in range(n_episodes):
         observation, _ = env.reset()
@@ -297,7 +304,6 @@ def run(args: argparse.Namespace) -> None:
             f"spaces {env.observation_space.shape}/{env.action_space.shape}"
         )
     env.reset(seed=args.seed)
-    eval_env.reset(seed=args.seed + 1)
     dataset = d3rlpy.dataset.MDPDataset(**arrays)
     log(
         f"d3rlpy {d3rlpy.__version__}, gymnasium {gym.__version__}: {args.algo} on {args.dataset} "
@@ -327,7 +333,10 @@ def run(args: argparse.Namespace) -> None:
 
     def evaluate_now(online_steps: int) -> None:
         returns = evaluate(
-            lambda obs: algo.predict(np.asarray(obs, dtype=np.float32)[None])[0], eval_env, args.n_eval_episodes
+            lambda obs: algo.predict(np.asarray(obs, dtype=np.float32)[None])[0],
+            eval_env,
+            args.n_eval_episodes,
+            seed=args.eval_seed,
         )
         records.append(make_record(online_steps, returns, args.env_id))
         write_records_csv(args.out_csv, records)
@@ -379,6 +388,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--eval-freq", type=int, required=True)
     parser.add_argument("--n-eval-episodes", type=int, required=True)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-seed", type=int, default=None, help="reseed the eval env before every evaluation")
     parser.add_argument("--updates-per-step", type=int, default=1)
     parser.add_argument("--hidden-sizes", type=int, nargs="+", default=None)
     parser.add_argument("--out-csv", required=True)
