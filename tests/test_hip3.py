@@ -303,3 +303,12 @@ def test_deterministic_actions_break_ties_toward_the_best_ranked_policy(offline_
         np.testing.assert_array_equal(offline_hip3.predict(observations, deterministic=True)[0], expected)
     finally:
         offline_hip3.bandit = trained
+
+
+def test_finished_offline_jobs_are_not_reopened(offline_hip3, hopper_dataset):
+    logs = os.path.join(offline_hip3.run_dir, "offline", "ref0", "logs", "progress.csv")
+    stamp, size = os.stat(logs).st_mtime_ns, os.path.getsize(logs)
+    again = HiP3("Hopper-v4", run_dir=offline_hip3.run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
+    # The online jobs of a benchmark call learn_offline on the shared pool: its training logs must survive that.
+    assert (os.stat(logs).st_mtime_ns, os.path.getsize(logs)) == (stamp, size) and size > 0
+    assert [entry.name for entry in again.pool] == [entry.name for entry in offline_hip3.pool]

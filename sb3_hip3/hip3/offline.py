@@ -111,6 +111,11 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     """
     th.set_num_threads(job.n_threads)
     os.makedirs(os.path.join(job.job_dir, "snapshots"), exist_ok=True)
+    plan = job.plan()
+    progress = read_progress(job.job_dir)
+    if progress["blocks_done"] >= len(plan):
+        # Finished: nothing to load, and the job's logs stay as they are (SB3's CSV logger would truncate them).
+        return _records(job, progress)
     ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
     start_states = np.load(job.start_states_path)
     seed = job.seed
@@ -125,7 +130,6 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         n_envs=job.n_model_eval_rollouts,
         seed=None if seed is None else seed + 1,
     )
-    progress = read_progress(job.job_dir)
     algorithm: type[SAC] = MOSAIC
     # A copy: SB3 writes into the policy_kwargs it is given, and the job's own arguments must stay as recorded.
     kwargs = copy.deepcopy({"reference_vector": job.reference_vector, **job.mosaic_kwargs})
@@ -141,7 +145,6 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
     model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
 
-    plan = job.plan()
     for block in range(progress["blocks_done"], len(plan)):
         phase, j, vector = plan[block]
         if isinstance(model, MOSAIC):
@@ -178,6 +181,10 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
             tmp.write_text(json.dumps(progress, indent=2))
         if previous is not None:
             os.remove(os.path.join(job.job_dir, previous))
+    return _records(job, progress)
+
+
+def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str, Any]]:
     return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
 
 
