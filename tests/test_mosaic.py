@@ -107,9 +107,38 @@ def test_mgda_direction_does_not_decrease_any_objective():
         assert (gradient @ direction).item() >= (direction @ direction).item() - 1e-9
 
 
-def test_reference_vectors_give_policies_in_the_right_order():
-    optimist = make_mosaic(reference_vector=(0.9, 0.1))
-    pessimist = make_mosaic(reference_vector=(0.1, 0.9))
+@pytest.mark.parametrize("ascent_gram", ["parameters", "actions"])
+def test_ascent_step_is_the_gradient_of_the_weighted_objectives(ascent_gram):
+    model = make_mosaic(reference_vector=(0.8, 0.2), constraint_threshold=-1.0, ascent_gram=ascent_gram)
+    model.learn(200)
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, 1)), dtype=th.float32)
+    parameters = [p for p in model.actor.parameters() if p.requires_grad]
+    ent_coef = th.exp(model.log_ent_coef.detach())
+    actions, log_prob = model.actor.action_log_prob(observations)
+    (f_r, f_u), entropy, j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
+    _, psi_gradient = model._alignment_and_gradient(j_norm, th.as_tensor(model.reference_vector, dtype=th.float32))
+
+    # Independently: the Gram matrix of the chosen space, its MGDA weights, and the gradient they define.
+    wrt = [actions] if ascent_gram == "actions" else parameters
+    flat = th.stack([th.cat([g.reshape(-1) for g in th.autograd.grad(f, wrt, retain_graph=True)]) for f in (f_r, f_u)])
+    expected_beta, expected_weights = ascent_weights((flat.double() @ flat.double().T).numpy(), psi_gradient)
+    weighted = float(expected_weights[0]) * f_r + float(expected_weights[1]) * f_u + entropy
+    expected = th.autograd.grad(weighted, parameters, retain_graph=True)
+
+    beta, weights, terms, term_weights = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient)
+    np.testing.assert_allclose(beta, expected_beta, atol=1e-8)
+    np.testing.assert_allclose(weights, expected_weights, atol=1e-8)
+    step = [sum(float(w) * term[i] for w, term in zip(term_weights, terms)) for i in range(len(parameters))]
+    for got, want in zip(step, expected):
+        th.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    # MGDA-UB: one gradient term, so one actor backward pass; exact MGDA needs the three separate ones.
+    assert len(terms) == (1 if ascent_gram == "actions" else 3)
+
+
+@pytest.mark.parametrize("ascent_gram", ["parameters", "actions"])
+def test_reference_vectors_give_policies_in_the_right_order(ascent_gram):
+    optimist = make_mosaic(reference_vector=(0.9, 0.1), ascent_gram=ascent_gram)
+    pessimist = make_mosaic(reference_vector=(0.1, 0.9), ascent_gram=ascent_gram)
     for model in (optimist, pessimist):
         model.learn(1000)
     state = np.zeros((1, 1), dtype=np.float32)
@@ -175,6 +204,8 @@ def test_bad_arguments_and_missing_info_key():
         make_mosaic(similarity="angle")
     with pytest.raises(ValueError, match="reward_bounds"):
         make_mosaic(reward_bounds=(1.0, -1.0))
+    with pytest.raises(ValueError, match="ascent_gram"):
+        make_mosaic(ascent_gram="critics")
     model = MOSAIC("MlpPolicy", NoUncertaintyEnv(), learning_starts=10, device="cpu")
     with pytest.raises(KeyError, match="'uncertainty'"):
         model.learn(20)

@@ -133,6 +133,7 @@ MOSAIC_KEYS = (
     "reward_bounds",
     "similarity",
     "max_ent_coef",
+    "ascent_gram",
     "learning_rate",
     "buffer_size",
     "learning_starts",

@@ -23,6 +23,8 @@ SelfMOSAIC = TypeVar("SelfMOSAIC", bound="MOSAIC")
 
 #: Stage codes logged as ``train/stage``: its mean over a log interval is the fraction of ascent steps.
 CORRECTION, ASCENT = 0, 1
+#: Where the ascent stage measures the objectives' gradients for MGDA's Gram matrix (see ``MOSAIC``'s ascent_gram).
+ASCENT_GRAMS = ("parameters", "actions")
 
 #: ``cos(10 deg)``: the default target region is a cone of +-10 degrees around the reference vector.
 DEFAULT_CONSTRAINT_THRESHOLD = float(np.cos(np.deg2rad(10.0)))
@@ -110,7 +112,12 @@ class MOSAIC(SAC):
          Frank-Wolfe (Eq. 5) gives beta, and the actor follows ``sum_k beta_k grad F_k + grad H``: the MGDA direction,
          which increases J_r, J_u and Psi to first order, plus the entropy regulariser with weight one. A third,
          actor-only backward pass gives grad H; folding H into the objectives instead would let MGDA's weights
-         scale (even flip) the entropy bonus.
+         scale (even flip) the entropy bonus. With ``ascent_gram="actions"`` (MGDA-UB, Sener & Koltun 2018) the
+         Gram matrix is that of the gradients with respect to the batch's reparameterised actions, the last
+         quantity both objectives share: two critic-only backward passes, then one actor backward pass of
+         ``sum_k w_k grad_a G_k`` and H together (the critics are not traversed again), about 3/5 of the exact
+         stage's backward work. Its weights minimise an upper bound of the exact min-norm objective, so the step is
+         a common ascent direction of (J_r, J_u, Psi) in action space, not always in parameter space.
     5. Polyak update of both target pairs.
 
     **About psi.** Table 6 gives ``psi = -0.999``. On the paper's cosine scale, and with both normalized objectives
@@ -132,6 +139,8 @@ class MOSAIC(SAC):
     :param similarity: ``"cosine"`` (paper) or ``"kl"`` (P3), see :func:`alignment`.
     :param max_ent_coef: upper bound on the tuned alpha (Table 6: 1.0; alpha is in normalized-reward units here);
         ``None``: unbounded, as SB3's SAC.
+    :param ascent_gram: ``"parameters"`` (exact MGDA on the actor-parameter gradients, the paper's Eq. 5) or
+        ``"actions"`` (MGDA-UB, cheaper; see step 4).
     The remaining parameters are SAC's, with the same defaults.
     """
 
@@ -150,6 +159,7 @@ class MOSAIC(SAC):
         reward_bounds: tuple[float, float] | None = None,
         similarity: str = "cosine",
         max_ent_coef: float | None = None,
+        ascent_gram: str = "parameters",
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -182,6 +192,8 @@ class MOSAIC(SAC):
             raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
         if kappa <= 0:
             raise ValueError(f"kappa must be positive, got {kappa}")
+        if ascent_gram not in ASCENT_GRAMS:
+            raise ValueError(f"ascent_gram must be one of {ASCENT_GRAMS}, got {ascent_gram!r}")
         if reward_bounds is not None and not reward_bounds[0] <= reward_bounds[1]:
             raise ValueError(f"reward_bounds must be (r_min, r_max) with r_min <= r_max, got {reward_bounds!r}")
         if replay_buffer_class is None:
@@ -225,6 +237,7 @@ class MOSAIC(SAC):
         self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
         self.similarity = similarity
         self.max_ent_coef = max_ent_coef
+        self.ascent_gram = ascent_gram
         self.tracked_reward_bounds = (0.0, 1.0)
         self._has_tracked_bounds = False
         if _init_setup_model:
@@ -350,6 +363,38 @@ class MOSAIC(SAC):
             gradients.append([th.zeros_like(p) if g is None else g for p, g in zip(parameters, grads)])
         return gradients
 
+    def _ascent_direction(
+        self,
+        objectives: Sequence[th.Tensor],
+        entropy_bonus: th.Tensor,
+        actions_pi: th.Tensor,
+        psi_gradient: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, list[list[th.Tensor]], list[float]]:
+        """
+        The ascent stage's step (Alg. 2 lines 17-19): MGDA's weights and the actor-parameter gradient of
+        ``w_r G_r + w_u G_u + H``, as gradients and the weights :meth:`_actor_step` combines them with.
+
+        :param objectives: ``[G_r, G_u]`` on the batch, differentiable in the actor through ``actions_pi``.
+        :param entropy_bonus: H.
+        :param actions_pi: the batch's reparameterised actions (batch, action_dim).
+        :param psi_gradient: dPsi/dJ (2,).
+        :return: ``beta`` (3,), the weights ``(w_r, w_u)``, and the step's gradient terms (each one tensor per actor
+            parameter) with their weights.
+        """
+        parameters = [p for p in self.actor.parameters() if p.requires_grad]
+        if self.ascent_gram == "actions":
+            action_gradients = [th.autograd.grad(g, actions_pi, retain_graph=True)[0] for g in objectives]
+            flat = th.stack([g.reshape(-1) for g in action_gradients]).double()
+            beta, weights = ascent_weights((flat @ flat.T).cpu().numpy(), psi_gradient)
+            combined = float(weights[0]) * action_gradients[0] + float(weights[1]) * action_gradients[1]
+            # One pass through the actor for both terms: the weighted objectives enter through the actions only.
+            grads = th.autograd.grad([actions_pi, entropy_bonus], parameters, grad_outputs=[combined, None], allow_unused=True)
+            return beta, weights, [[th.zeros_like(p) if g is None else g for p, g in zip(parameters, grads)]], [1.0]
+        gradients = self._actor_gradients([*objectives, entropy_bonus])
+        flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients[:2]]).double()
+        beta, weights = ascent_weights((flat @ flat.T).cpu().numpy(), psi_gradient)
+        return beta, weights, gradients, [weights[0], weights[1], 1.0]
+
     def _actor_step(self, gradients: list[list[th.Tensor]], weights: Sequence[float]) -> None:
         """Ascend ``sum_k weights_k gradients_k`` with the actor's optimizer."""
         parameters = [p for p in self.actor.parameters() if p.requires_grad]
@@ -408,11 +453,10 @@ class MOSAIC(SAC):
                 # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi) with grad Psi by the chain rule, plus SAC's
                 # entropy bonus with weight one (it regularises the step; it is not one of the objectives).
                 stage = ASCENT
-                gradients = self._actor_gradients([g_r, g_u, entropy_bonus])
-                flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients[:2]]).double()
-                gram = (flat @ flat.T).cpu().numpy()
-                beta, weights = ascent_weights(gram, psi_gradient)
-                self._actor_step(gradients, [weights[0], weights[1], 1.0])
+                beta, weights, terms, term_weights = self._ascent_direction(
+                    [g_r, g_u], entropy_bonus, actions_pi, psi_gradient
+                )
+                self._actor_step(terms, term_weights)
                 actor_objective = float(weights[0]) * g_r + float(weights[1]) * g_u + entropy_bonus
             actor_loss = -actor_objective
 
