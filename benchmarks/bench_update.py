@@ -4,8 +4,10 @@ same process, for each torch thread setting. The ratio SAC / MOSAIC updates per 
 
     python benchmarks/bench_update.py --threads 1 2 --out benchmarks/results/update.md
 
-MOSAIC is timed in both of its stages: ascent (MGDA, two actor backward passes; forced with constraint_threshold=-1)
-and correction (one actor backward pass; forced with constraint_threshold=1.01). Both do twice SAC's critic work.
+MOSAIC is timed in both of its stages: ascent (forced with constraint_threshold=-1), with exact MGDA
+(ascent_gram="parameters": two backward passes through actor and critics and one through the actor) and with MGDA-UB
+(ascent_gram="actions": two critic-only backward passes and one through the actor), and correction (one backward pass
+through actor and critic; forced with constraint_threshold=1.01). All do twice SAC's critic work.
 """
 
 import argparse
@@ -79,6 +81,7 @@ def main() -> None:
         models = {
             "SAC": build("sac", args.buffer_steps),
             "MOSAIC ascent": build("mosaic", args.buffer_steps, constraint_threshold=-1.0),
+            "MOSAIC ascent MGDA-UB": build("mosaic", args.buffer_steps, constraint_threshold=-1.0, ascent_gram="actions"),
             "MOSAIC correction": build("mosaic", args.buffer_steps, constraint_threshold=1.01),
         }
         # Interleave the timings so that a burst of load on the machine hits every model alike.
@@ -98,14 +101,17 @@ def main() -> None:
         f"Batch 256, actor and critics 256x256, {args.gradient_steps} updates per timing, best of {args.repeats} "
         "interleaved timings per model.",
         "",
-        "| torch threads | SAC (updates/s) | MOSAIC ascent (updates/s) | MOSAIC correction (updates/s) "
-        "| cost ratio ascent / SAC | cost ratio correction / SAC |",
-        "|---|---|---|---|---|---|",
+        "| torch threads | SAC (updates/s) | MOSAIC ascent (updates/s) | MOSAIC ascent, MGDA-UB (updates/s) "
+        "| MOSAIC correction (updates/s) | cost ratio ascent / SAC | cost ratio ascent MGDA-UB / SAC "
+        "| cost ratio correction / SAC |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for threads, rates in rows:
         sac, ascent, correction = rates["SAC"], rates["MOSAIC ascent"], rates["MOSAIC correction"]
+        upper_bound = rates["MOSAIC ascent MGDA-UB"]
         lines.append(
-            f"| {threads} | {sac:.0f} | {ascent:.0f} | {correction:.0f} | {sac / ascent:.2f}x | {sac / correction:.2f}x |"
+            f"| {threads} | {sac:.0f} | {ascent:.0f} | {upper_bound:.0f} | {correction:.0f} | {sac / ascent:.2f}x "
+            f"| {sac / upper_bound:.2f}x | {sac / correction:.2f}x |"
         )
     lines += [
         "",

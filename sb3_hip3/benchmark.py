@@ -544,11 +544,34 @@ def collect_runs(layout: Layout) -> pd.DataFrame:
     return runs
 
 
-def summary_table(runs: pd.DataFrame) -> pd.DataFrame:
-    """Final normalized score per (env, dataset, task) x method: mean, std and number of seeds."""
-    final = runs.sort_values("online_steps").groupby(["method", "env", "dataset", "task", "seed"]).tail(1)
-    grouped = final.groupby(["env", "dataset", "task", "method"])["normalized_score"]
+def summary_table(runs: pd.DataFrame, last: int = 1) -> pd.DataFrame:
+    """
+    Normalized score per (env, dataset, task) x method over seeds: mean, sample std and number of seeds.
+
+    :param last: each seed's score is the mean of its last ``last`` evaluations (1: the final score, as the paper).
+    """
+    keys = ["method", "env", "dataset", "task", "seed"]
+    per_seed = runs.sort_values("online_steps").groupby(keys).tail(last).groupby(keys)["normalized_score"].mean()
+    grouped = per_seed.reset_index().groupby(["env", "dataset", "task", "method"])["normalized_score"]
     return grouped.agg(["mean", "std", "count"]).reset_index()
+
+
+def _markdown_table(table: pd.DataFrame) -> list[str]:
+    """One row per cell, one column per method, ``mean ± std (n)``, the best mean of the row in bold."""
+    methods = sorted(table["method"].unique())
+    lines = ["| env | dataset | task | " + " | ".join(methods) + " |", "|---|---|---|" + "---|" * len(methods)]
+    for (env, dataset, task), cell in table.groupby(["env", "dataset", "task"]):
+        best = cell["mean"].max()
+        entries = []
+        for method in methods:
+            row = cell[cell["method"] == method]
+            if row.empty:
+                entries.append("-")
+                continue
+            text = _mean_std(row.iloc[0])
+            entries.append(f"**{text}**" if row["mean"].iloc[0] == best and len(cell) > 1 else text)
+        lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
+    return lines
 
 
 def _mean_std(row: pd.Series) -> str:
@@ -599,21 +622,13 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
         lines.append("No finished online job yet.")
     else:
         table = summary_table(runs)
-        methods = sorted(table["method"].unique())
-        lines.append("| env | dataset | task | " + " | ".join(methods) + " |")
-        lines.append("|---|---|---|" + "---|" * len(methods))
-        for (env, dataset, task), cell in table.groupby(["env", "dataset", "task"]):
-            best = cell["mean"].max()
-            entries = []
-            for method in methods:
-                row = cell[cell["method"] == method]
-                if row.empty:
-                    entries.append("-")
-                    continue
-                text = _mean_std(row.iloc[0])
-                entries.append(f"**{text}**" if row["mean"].iloc[0] == best and len(cell) > 1 else text)
-            lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
+        lines += _markdown_table(table)
         lines += ["", *hip3_standing(table)]
+        # One evaluation of a few episodes is noisy (a Hopper policy that falls once scores near zero): the same
+        # comparison on each seed's last three evaluations.
+        lines += ["", "## The same on the mean of each seed's last three evaluations", ""]
+        lines += _markdown_table(summary_table(runs, last=3))
+        lines += ["", *hip3_standing(summary_table(runs, last=3))[2:]]
         _plot_curves(layout, runs)
     env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
     preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))

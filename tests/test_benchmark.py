@@ -6,7 +6,19 @@ import os
 import pandas as pd
 import pytest
 
-from sb3_hip3.benchmark import RUN_COLUMNS, Job, Layout, collect_runs, is_done, main, plan, run_benchmark, settings_hash
+from sb3_hip3.benchmark import (
+    RUN_COLUMNS,
+    Job,
+    Layout,
+    collect_runs,
+    hip3_standing,
+    is_done,
+    main,
+    plan,
+    run_benchmark,
+    settings_hash,
+    summary_table,
+)
 
 CELL = [("Hopper-v4", "random")]
 
@@ -103,3 +115,21 @@ def test_a_job_of_other_settings_runs_again_and_leaves_the_report(tmp_path):
     bandit = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("bandit", "ucb"),))
     blocks = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("block_steps", 30),))
     assert layout.offline_dir(bandit) == layout.offline_dir(offline) != layout.offline_dir(blocks)
+
+
+def test_summary_over_the_last_evaluations_and_the_standing_sentences():
+    rows = []
+    for method, seed, scores in (("hip3", 0, [0, 10, 20, 30]), ("hip3", 1, [0, 20, 30, 40]), ("sac", 0, [0, 5, 5, 50])):
+        rows += [
+            {"method": method, "env": "Hopper-v4", "dataset": "random", "task": "same", "seed": seed, "online_steps": step,
+             "normalized_score": score, "return": 0.0, "wall_s": 1.0}
+            for step, score in zip((0, 1000, 2000, 3000), scores)
+        ]  # fmt: skip
+    runs = pd.DataFrame(rows)
+    final = summary_table(runs).set_index("method")
+    assert final.loc["hip3", "mean"] == 35 and final.loc["sac", "mean"] == 50 and final.loc["hip3", "count"] == 2
+    last3 = summary_table(runs, last=3).set_index("method")
+    assert last3.loc["hip3", "mean"] == 25 and last3.loc["sac", "mean"] == 20
+    standing = "\n".join(hip3_standing(summary_table(runs)))
+    # sac has one seed: no spread to weigh the margin against, so the verdict is not called clear.
+    assert "hip3 loses" in standing and "not a clear result" in standing and "± n/a (n=1)" in standing
