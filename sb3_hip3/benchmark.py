@@ -388,6 +388,8 @@ def execute(job: Job, layout: Layout, preset: str) -> str:
     th.set_num_threads(1)
     job_dir = layout.job_dir(job)
     os.makedirs(job_dir, exist_ok=True)
+    # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
+    expected_hash = settings_hash(job, preset)
     start = time.perf_counter()
     with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
@@ -399,7 +401,7 @@ def execute(job: Job, layout: Layout, preset: str) -> str:
             raise
     result = {
         "job": asdict(job),
-        "settings_hash": settings_hash(job, preset),
+        "settings_hash": expected_hash,
         "wall_s": time.perf_counter() - start,
         "records": records or [],
     }

@@ -193,8 +193,8 @@ class DynaCallback(BaseCallback):
     :param fit_kwargs: keyword arguments of :meth:`ProbabilisticEnsemble.fit` for the retraining (e.g. ``max_epochs``).
     :param min_real_transitions: no model update before D_E holds this many transitions.
     :param initial_rollout_states: fill D_M, without retraining, as soon as D_E holds this many states instead of
-        waiting ``model_train_freq`` steps with all-real batches; for a model already fitted offline (HiP3,
-        MOPO + MBPO). ``None`` (MBPO from scratch): the first rollouts follow the first model update.
+        waiting ``model_train_freq`` steps with all-real batches (whichever comes first); for a model already fitted
+        offline (HiP3, MOPO + MBPO). ``None`` (MBPO from scratch): the first rollouts follow the first model update.
     :param seed: seed of the model rollouts.
     """
 

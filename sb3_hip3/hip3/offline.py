@@ -37,6 +37,7 @@ MOSAIC_ONLY_ARGUMENTS = (
     "reward_bounds",
     "similarity",
     "max_ent_coef",
+    "ascent_gram",
 )
 
 PROGRESS_FILE = "progress.json"
