@@ -617,7 +617,9 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     if command:
         lines += [f"Command: `{command}`", ""]
     lines += [
-        "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold.",
+        "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold. "
+        f"Results revision {RESULTS_REVISION}: every run below was made with the settings of this checkout (each "
+        "job's `done.json` holds their hash; runs of other settings are left out).",
         "",
     ]
     if runs.empty:
