@@ -601,7 +601,12 @@ def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
         wins += margin > 0
         clear += resolved and margin > 0
         verdict = "wins" if margin > 0 else "loses"
-        caveat = "" if resolved else "; within the seeds' spread, not a clear result"
+        if resolved:
+            caveat = ""
+        elif min(mine["count"], best_other["count"]) < 2:
+            caveat = "; one seed, not a clear result"
+        else:
+            caveat = "; within the seeds' spread, not a clear result"
         lines.append(
             f"- {env} {dataset}, {task} task: {method} {verdict} ({_mean_std(mine)} vs {best_other['method']} "
             f"{_mean_std(best_other)}, {margin:+.1f} points{caveat})."
