@@ -12,6 +12,7 @@ MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resume
 """
 
 import copy
+import inspect
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -28,16 +29,10 @@ from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
 
-#: MOSAIC's own constructor arguments, which a SAC job (``penalty_coef`` set) leaves out.
-MOSAIC_ONLY_ARGUMENTS = (
-    "reference_vector",
-    "constraint_threshold",
-    "kappa",
-    "uncertainty_key",
-    "reward_bounds",
-    "similarity",
-    "max_ent_coef",
-    "ascent_gram",
+#: MOSAIC's own constructor arguments, which a SAC job (``penalty_coef`` set) leaves out: read from the signatures, so
+#: that a new MOSAIC argument cannot reach SAC.
+MOSAIC_ONLY_ARGUMENTS = tuple(
+    name for name in inspect.signature(MOSAIC.__init__).parameters if name not in inspect.signature(SAC.__init__).parameters
 )
 
 PROGRESS_FILE = "progress.json"
