@@ -6,8 +6,8 @@ The benchmark protocol (PROTOCOL.md) as a list of independent, resumable jobs on
 Jobs are (method, dataset, task, seed). Offline artifacts (datasets, ensembles, pools, MOPO policies) are computed once
 per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` with a
 hash of the settings it ran with and is never rerun while they stay the same; an interrupted benchmark started again
-goes on with what is missing, and a job whose settings changed (a YAML edit, :data:`RESULTS_REVISION`) runs again
-instead of mixing old and new numbers. Results go to
+goes on with what is missing, and a job whose settings changed (an edit of a YAML key it reads, its method's
+:data:`METHOD_REVISIONS`) runs again instead of mixing old and new numbers. Results go to
 ``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of the final normalized score
 per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve PNG per cell.
 
@@ -67,9 +67,31 @@ TRACKED_CELLS = (
 )
 TASKS = ("same", "novel")
 FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
-#: Part of every offline and online job's settings hash: raised when a code change alters what those jobs compute, so
-#: that their finished results are recomputed rather than reported next to new ones.
-RESULTS_REVISION = 2
+#: Part of the settings hash of each method's offline and online jobs: raised when a code change alters what that
+#: method computes, so that its finished results are recomputed rather than reported next to new ones. A change in
+#: code several methods run (the Dyna engine: hip3, ls_pool, mbpo, mopo_mbpo) raises each of them.
+METHOD_REVISIONS = {"hip3": 2, "ls_pool": 2, "sac": 2, "mbpo": 2, "mopo_mbpo": 2, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
+_SAC_KEYS = (
+    "learning_rate", "batch_size", "gamma", "tau", "policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq",
+    "n_eval_episodes",
+)  # fmt: skip
+_DYNA_KEYS = (
+    "ensemble_kwargs", "model_fit_kwargs", "model_train_freq", "online_rollout_batch_size", "model_retain_epochs",
+    "real_ratio",
+)  # fmt: skip
+_OFFLINE_BUDGET_KEYS = ("n_reference_vectors", "n_global_blocks", "n_local_blocks", "block_steps")
+#: The keys of HiP3's preset (hip3.yml) each method's jobs read, None for all: its settings hash covers these only, so
+#: an edit of HiP3's own keys does not rerun the baselines. The jobs read their settings through
+#: :func:`method_settings`, so a key missing here fails with a KeyError instead of going unhashed.
+METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
+    "hip3": None,
+    "ls_pool": None,
+    "sac": _SAC_KEYS,
+    "mbpo": _SAC_KEYS + _DYNA_KEYS,
+    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size",),
+    "d3rlpy_calql": ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS),
+    "d3rlpy_iql": ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS),
+}
 RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
 #: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
@@ -182,17 +204,15 @@ def is_done(job: Job, layout: Layout) -> bool:
 
 def job_settings(job: Job, preset: str) -> dict[str, Any]:
     """
-    Everything a job's result depends on besides the code: the resolved hyper-parameters it reads (HiP3's preset
-    with the job's overrides, and the method's own values), restricted to its stage.
+    Everything a job's result depends on besides the code: the resolved hyper-parameters it reads (its method's keys
+    of HiP3's preset with the job's overrides, and the method's own values), restricted to its stage.
     """
     if job.kind == "dataset":
         return {"kind": job.kind, "env_id": job.env_id, "dataset": job.dataset, "preset": preset}
-    settings = preset_settings(job.env_id, preset, job.overrides)
     if job.kind == "ensemble":
+        settings = preset_settings(job.env_id, preset, job.overrides)
         keys = ("ensemble_kwargs", "model_fit_kwargs")
         return {"kind": job.kind, "seed": job.seed, **{key: settings[key] for key in keys}}
-    if job.kind == "offline":
-        settings = {key: value for key, value in settings.items() if key not in ONLINE_ONLY_KEYS}
     extra: dict[str, Any] = {}
     if job.method in ("sac", "mbpo"):
         extra["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
@@ -201,7 +221,19 @@ def job_settings(job: Job, preset: str) -> dict[str, Any]:
         extra["mopo_uncertainty"] = MOPO_UNCERTAINTY
     if job.method == "ls_pool":
         extra["penalties"] = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
-    return {"revision": RESULTS_REVISION, "job": asdict(job), "settings": settings, **extra}
+    revision = METHOD_REVISIONS[job.method]
+    return {"revision": revision, "job": asdict(job), "settings": method_settings(job, preset), **extra}
+
+
+def method_settings(job: Job, preset: str) -> dict[str, Any]:
+    """The part of HiP3's preset (with the job's overrides) that ``job`` reads: its method's keys, for its stage."""
+    settings = preset_settings(job.env_id, preset, job.overrides)
+    keys = METHOD_SETTINGS[job.method]
+    if keys is not None:
+        settings = {key: settings[key] for key in keys}
+    if job.kind == "offline":
+        settings = {key: value for key, value in settings.items() if key not in ONLINE_ONLY_KEYS}
+    return settings
 
 
 def settings_hash(job: Job, preset: str) -> str:
@@ -221,11 +253,16 @@ def preset_settings(env_id: str, preset: str, overrides: Iterable[tuple[str, Any
     return settings
 
 
+def offline_updates(settings: dict[str, Any]) -> int:
+    """HiP3's offline gradient updates, n (Tg + 2 Tl) Te: the budget of every offline stage."""
+    per_vector = settings["n_global_blocks"] + 2 * settings["n_local_blocks"]
+    return settings["n_reference_vectors"] * per_vector * settings["block_steps"]
+
+
 def budget(settings: dict[str, Any]) -> dict[str, int]:
     """The real budgets of a preset: offline gradient updates, online env steps, updates per env step."""
-    per_vector = settings["n_global_blocks"] + 2 * settings["n_local_blocks"]
     return {
-        "offline_updates": settings["n_reference_vectors"] * per_vector * settings["block_steps"],
+        "offline_updates": offline_updates(settings),
         "online_steps": settings["n_timesteps"],
         "updates_per_step": settings["gradient_steps"],
     }
@@ -247,7 +284,7 @@ def _sac_kwargs(settings: dict[str, Any], seed: int) -> dict[str, Any]:
 
 
 def _hip3(job: Job, layout: Layout, preset: str) -> HiP3:
-    settings = preset_settings(job.env_id, preset, job.overrides)
+    settings = preset_settings(job.env_id, preset, job.overrides)  # all of it: HiP3 and the LS pool read every key
     settings.pop("n_timesteps")
     run_dir = layout.offline_dir(job)
     os.makedirs(os.path.join(run_dir, "model"), exist_ok=True)
@@ -288,7 +325,7 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
         _hip3(job, layout, preset).learn_offline(dataset)
         return
     # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
-    settings = preset_settings(job.env_id, preset)
+    settings = method_settings(job, preset)
     key = (env_family(job.env_id), job.dataset)
     if key not in MOPO_CONFIGS:
         raise ValueError(f"MOPO has no (horizon, penalty) for {key}: known are {sorted(MOPO_CONFIGS)}")
@@ -303,12 +340,12 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
     mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **_sac_kwargs(settings, job.seed))
     mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
     # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
-    mopo.learn(budget(settings)["offline_updates"] * n_envs, log_interval=max(1, 4_000 // horizon))
+    mopo.learn(offline_updates(settings) * n_envs, log_interval=max(1, 4_000 // horizon))
     _atomic_save(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
 
 
 def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]]:
-    settings = preset_settings(job.env_id, preset, job.overrides)
+    settings = method_settings(job, preset)
     task_env = job.env_id if job.task == "same" else novel_env_id(job.env_id)
     log_dir = os.path.join(layout.job_dir(job), "logs")
     if job.method in ("hip3", "ls_pool"):
@@ -322,7 +359,7 @@ def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]
             layout.dataset_path(job.env_id, job.dataset),
             job.env_id,
             task_env,
-            offline_steps=budget(settings)["offline_updates"],
+            offline_steps=offline_updates(settings),
             online_steps=settings["n_timesteps"],
             eval_freq=settings["eval_freq"],
             n_eval_episodes=settings["n_eval_episodes"],
@@ -621,10 +658,13 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
     if command:
         lines += [f"Command: `{command}`", ""]
+    methods = [] if runs.empty else sorted(runs["method"].unique())
+    revisions = ", ".join(f"{method} {METHOD_REVISIONS[method]}" for method in methods) or "none"
     lines += [
         "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold. "
-        f"Results revision {RESULTS_REVISION}: every run below was made with the settings of this checkout (each "
-        "job's `done.json` holds their hash; runs of other settings are left out).",
+        "Every run below was made with the settings of this checkout (each job's `done.json` holds the hash of the "
+        f"settings it read and of its method's code revision; runs of other settings are left out). Code revisions: "
+        f"{revisions}.",
         "",
     ]
     if runs.empty:

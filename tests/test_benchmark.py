@@ -14,6 +14,7 @@ from sb3_hip3.benchmark import (
     hip3_standing,
     is_done,
     main,
+    method_settings,
     plan,
     run_benchmark,
     settings_hash,
@@ -115,6 +116,32 @@ def test_a_job_of_other_settings_runs_again_and_leaves_the_report(tmp_path):
     bandit = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("bandit", "ucb"),))
     blocks = Job("online", "hip3", "Hopper-v4", "random", 0, "same", overrides=(("block_steps", 30),))
     assert layout.offline_dir(bandit) == layout.offline_dir(offline) != layout.offline_dir(blocks)
+
+
+def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
+    import sb3_hip3.benchmark as benchmark
+
+    jobs = {method: Job("online", method, "Hopper-v4", "random", 0, "same") for method in ("hip3", "sac", "mbpo", "mopo_mbpo")}
+    before = {method: settings_hash(job, "smoke") for method, job in jobs.items()}
+    original = benchmark.preset_settings
+
+    def edited(key, value):
+        monkeypatch.setattr(benchmark, "preset_settings", lambda *args, **kwargs: {**original(*args, **kwargs), key: value})
+        return {method: settings_hash(job, "smoke") != before[method] for method, job in jobs.items()}
+
+    # A HiP3-only key (the bandit's) reruns HiP3 alone; a Dyna key the model-based methods; a SAC key all of them.
+    assert edited("bandit_kwargs", {"omega": 2.0}) == {"hip3": True, "sac": False, "mbpo": False, "mopo_mbpo": False}
+    assert edited("real_ratio", 0.5) == {"hip3": True, "sac": False, "mbpo": True, "mopo_mbpo": True}
+    assert edited("learning_rate", 1e-3) == {"hip3": True, "sac": True, "mbpo": True, "mopo_mbpo": True}
+    monkeypatch.setattr(benchmark, "preset_settings", original)
+    # A method's code revision is part of its hash only.
+    monkeypatch.setitem(benchmark.METHOD_REVISIONS, "sac", benchmark.METHOD_REVISIONS["sac"] + 1)
+    assert settings_hash(jobs["sac"], "smoke") != before["sac"] and settings_hash(jobs["hip3"], "smoke") == before["hip3"]
+    # The offline MOPO job reads no online key; a job reading a key outside its method's fails loudly.
+    offline = method_settings(Job("offline", "mopo_mbpo", "Hopper-v4", "random", 0), "smoke")
+    assert "n_reference_vectors" in offline and "gradient_steps" not in offline and "n_timesteps" not in offline
+    with pytest.raises(KeyError):
+        method_settings(jobs["sac"], "smoke")["bandit_kwargs"]
 
 
 def test_summary_over_the_last_evaluations_and_the_standing_sentences():
