@@ -29,7 +29,7 @@ import time
 import traceback
 from collections.abc import Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -58,6 +58,10 @@ METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool", "d3rlpy_calql", "d3rlp
 #: External peers, run in their own virtual environment (sb3_hip3.peers); they need no world model.
 PEER_METHODS = ("d3rlpy_calql", "d3rlpy_iql")
 DEFAULT_METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo")
+#: Methods that learn online from scratch and never read the dataset: their job in one cell is the same run as in any
+#: other cell of the env (same settings, task and seed), so it is computed once and the other cells copy its result
+#: (their ``done.json`` names it in ``same_as``).
+DATASET_FREE_METHODS = ("sac", "mbpo")
 #: The datasets x envs tracked first (PROTOCOL.md).
 TRACKED_CELLS = (
     ("Hopper-v4", "random"),
@@ -420,11 +424,28 @@ def _write_json(path: str, content: Any) -> None:
     os.replace(tmp_path, path)
 
 
+def finished_twin(job: Job, layout: Layout) -> Job | None:
+    """For a job of a :data:`DATASET_FREE_METHODS` method: the same job of another dataset, finished, if any."""
+    if job.kind != "online" or job.method not in DATASET_FREE_METHODS:
+        return None
+    twins = (replace(job, dataset=kind) for kind in DATASET_KINDS if kind != job.dataset)
+    return next((twin for twin in twins if is_done(twin, layout)), None)
+
+
 def execute(job: Job, layout: Layout, preset: str) -> str:
     """Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name."""
     th.set_num_threads(1)
     job_dir = layout.job_dir(job)
     os.makedirs(job_dir, exist_ok=True)
+    twin = finished_twin(job, layout)
+    if twin is not None:
+        with open(os.path.join(layout.job_dir(twin), "done.json")) as file:
+            result = json.load(file)
+        with open(os.path.join(job_dir, "log.txt"), "a") as log:
+            log.write(f"== {job.name}: {job.method} does not read the dataset; the result of {twin.name} copied\n")
+        result.update(job=asdict(job), settings_hash=settings_hash(job, preset), same_as=twin.name)
+        _write_json(os.path.join(job_dir, "done.json"), result)
+        return job.name
     # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
     expected_hash = settings_hash(job, preset)
     start = time.perf_counter()
@@ -458,16 +479,21 @@ def plan(
     ablation: str | None,
     layout: Layout,
 ) -> list[list[Job]]:
-    """The jobs in dependency stages: datasets, ensembles, offline stages, online runs (each stage parallel)."""
+    """
+    The jobs in dependency stages: datasets, ensembles, offline stages, online runs, and last the copies (the jobs of
+    :data:`DATASET_FREE_METHODS` whose twin in an earlier cell runs in the online stage). Each stage is parallel.
+    """
     variants: list[tuple[str, str, dict[str, Any]]] = [(method, "", {}) for method in methods]
     if ablation is not None:
         variants = [("hip3", name, overrides) for name, overrides in ABLATIONS[ablation].items()]
-    datasets, ensembles, offline, online = [], [], [], []
+    datasets, ensembles, offline, online, copies = [], [], [], [], []
+    computed: set[tuple[Any, ...]] = set()
     for env_id, kind in cells:
-        if not os.path.exists(layout.dataset_path(env_id, kind)):
+        needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)
+        if needs_data and not os.path.exists(layout.dataset_path(env_id, kind)):
             datasets.append(Job("dataset", "", env_id, kind, 0))
         for seed in seeds:
-            needs_model = any(method not in ("sac", "mbpo", *PEER_METHODS) for method, _, _ in variants)
+            needs_model = any(method not in (*DATASET_FREE_METHODS, *PEER_METHODS) for method, _, _ in variants)
             if needs_model:
                 ensembles.append(Job("ensemble", "", env_id, kind, seed))
             offline_keys = set()
@@ -480,8 +506,14 @@ def plan(
                         offline_keys.add(key)
                         offline.append(candidate)
                 for task in tasks:
-                    online.append(Job("online", method, env_id, kind, seed, task, variant, overrides_tuple))
-    return [stage for stage in (datasets, ensembles, offline, online) if stage]
+                    job = Job("online", method, env_id, kind, seed, task, variant, overrides_tuple)
+                    twin_key = (method, env_id, seed, task, variant, overrides_tuple)
+                    if method in DATASET_FREE_METHODS and twin_key in computed:
+                        copies.append(job)
+                    else:
+                        computed.add(twin_key)
+                        online.append(job)
+    return [stage for stage in (datasets, ensembles, offline, online, copies) if stage]
 
 
 def run_benchmark(

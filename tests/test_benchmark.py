@@ -11,6 +11,7 @@ from sb3_hip3.benchmark import (
     Job,
     Layout,
     collect_runs,
+    execute,
     hip3_standing,
     is_done,
     main,
@@ -142,6 +143,36 @@ def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
     assert "n_reference_vectors" in offline and "gradient_steps" not in offline and "n_timesteps" not in offline
     with pytest.raises(KeyError):
         method_settings(jobs["sac"], "smoke")["bandit_kwargs"]
+
+
+def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
+    layout = Layout(str(tmp_path), None, "smoke")
+    cells = [("Hopper-v4", "random"), ("Hopper-v4", "medium-replay")]
+    stages = plan("smoke", cells, ("same",), (0,), ("sac", "hip3"), None, layout)
+    # SAC's medium-replay job is its random one: it waits in the last stage, while HiP3 runs in both cells.
+    assert [job.name for job in stages[-1]] == ["online-sac-hopper-medium-replay-same-seed0"]
+    assert {job.name for job in stages[-2]} == {
+        "online-sac-hopper-random-same-seed0", "online-hip3-hopper-random-same-seed0",
+        "online-hip3-hopper-medium-replay-same-seed0",
+    }  # fmt: skip
+    twin, copy = stages[-2][0], stages[-1][0]
+    record = {"online_steps": 300, "normalized_score": 3.0, "return": 60.0}
+    os.makedirs(layout.job_dir(twin))
+    with open(os.path.join(layout.job_dir(twin), "done.json"), "w") as file:
+        json.dump(
+            {
+                "job": dataclasses.asdict(twin),
+                "settings_hash": settings_hash(twin, "smoke"),
+                "wall_s": 9.0,
+                "records": [record],
+            },
+            file,
+        )
+    # Copied, not run (a real SAC job would take far longer and write its own records).
+    assert execute(copy, layout, "smoke") == copy.name and is_done(copy, layout)
+    done = json.load(open(os.path.join(layout.job_dir(copy), "done.json")))
+    assert done["records"] == [record] and done["same_as"] == twin.name and done["job"]["dataset"] == "medium-replay"
+    assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
 
 
 def test_summary_over_the_last_evaluations_and_the_standing_sentences():
