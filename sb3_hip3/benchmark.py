@@ -690,7 +690,7 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
     if command:
         lines += [f"Command: `{command}`", ""]
-    methods = [] if runs.empty else sorted(runs["method"].unique())
+    methods = [] if runs.empty else sorted({label.split("[")[0] for label in runs["method"].unique()})
     revisions = ", ".join(f"{method} {METHOD_REVISIONS[method]}" for method in methods) or "none"
     lines += [
         "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold. "
@@ -704,12 +704,14 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     else:
         table = summary_table(runs)
         lines += _markdown_table(table)
-        lines += ["", *hip3_standing(table)]
+        # An ablation weighs HiP3 as configured (each table's first variant) against its variants.
+        focus = "hip3" if ablation is None else f"hip3[{next(iter(ABLATIONS[ablation]))}]"
+        lines += ["", *hip3_standing(table, focus)]
         # One evaluation of a few episodes is noisy (a Hopper policy that falls once scores near zero): the same
         # comparison on each seed's last three evaluations.
         lines += ["", "## The same on the mean of each seed's last three evaluations", ""]
         lines += _markdown_table(summary_table(runs, last=3))
-        lines += ["", *hip3_standing(summary_table(runs, last=3))[2:]]
+        lines += ["", *hip3_standing(summary_table(runs, last=3), focus)[2:]]
         _plot_curves(layout, runs)
     env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
     preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))

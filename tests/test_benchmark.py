@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from sb3_hip3.benchmark import (
+    METHOD_REVISIONS,
     RUN_COLUMNS,
     Job,
     Layout,
@@ -20,6 +21,7 @@ from sb3_hip3.benchmark import (
     run_benchmark,
     settings_hash,
     summary_table,
+    write_report,
 )
 
 CELL = [("Hopper-v4", "random")]
@@ -175,7 +177,7 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
 
 
-def test_summary_over_the_last_evaluations_and_the_standing_sentences():
+def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     rows = []
     for method, seed, scores in (("hip3", 0, [0, 10, 20, 30]), ("hip3", 1, [0, 20, 30, 40]), ("sac", 0, [0, 5, 5, 50])):
         rows += [
@@ -188,6 +190,14 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences():
     assert final.loc["hip3", "mean"] == 35 and final.loc["sac", "mean"] == 50 and final.loc["hip3", "count"] == 2
     last3 = summary_table(runs, last=3).set_index("method")
     assert last3.loc["hip3", "mean"] == 25 and last3.loc["sac", "mean"] == 20
+    ablation = runs.assign(method=runs["method"].map({"hip3": "hip3[with pool]", "sac": "hip3[without pool]"}))
+    write_report(Layout(str(tmp_path), None, "smoke"), ablation, "smoke", "pool")
+    report = open(os.path.join(tmp_path, "REPORT.md")).read()
+    # An ablation's verdicts are about HiP3 as configured (the first variant) against its variants.
+    assert (
+        "## Where hip3[with pool] wins and where it loses" in report
+        and f"Code revisions: hip3 {METHOD_REVISIONS['hip3']}." in report
+    )
     standing = "\n".join(hip3_standing(summary_table(runs)))
     # sac has one seed: no spread to weigh the margin against, so the verdict is not called clear.
     assert "hip3 loses" in standing and "not a clear result" in standing and "± n/a (n=1)" in standing
