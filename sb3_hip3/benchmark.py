@@ -50,6 +50,7 @@ from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.data import DATASET_KINDS, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.peers import ensure_d3rlpy_venv, run_d3rlpy
@@ -73,7 +74,8 @@ TASKS = ("same", "novel")
 FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 #: Part of the settings hash of each method's offline and online jobs: raised when a code change alters what that
 #: method computes, so that its finished results are recomputed rather than reported next to new ones. A change in
-#: code several methods run (the Dyna engine: hip3, ls_pool, mbpo, mopo_mbpo) raises each of them.
+#: code several methods run raises each of them: the Dyna engine (hip3, ls_pool, mbpo, mopo_mbpo), the evaluation
+#: (``EvaluationCallback``, ``evaluation_seed``: all of them).
 METHOD_REVISIONS = {"hip3": 2, "ls_pool": 2, "sac": 2, "mbpo": 2, "mopo_mbpo": 2, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
 _SAC_KEYS = (
     "learning_rate", "batch_size", "gamma", "tau", "policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq",
@@ -220,9 +222,14 @@ def job_settings(job: Job, preset: str) -> dict[str, Any]:
     extra: dict[str, Any] = {}
     if job.method in ("sac", "mbpo"):
         extra["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    if job.method in ("mbpo", "mopo_mbpo") and job.kind == "online":
+        # Module constants that act as hyper-parameters of these jobs.
+        extra["rollout_schedule"] = MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)]
     if job.method == "mopo_mbpo":
         extra["mopo"] = MOPO_CONFIGS.get((env_family(job.env_id), job.dataset))
         extra["mopo_uncertainty"] = MOPO_UNCERTAINTY
+        if job.kind == "online":
+            extra["initial_rollout_states"] = INITIAL_ROLLOUT_STATES
     if job.method == "ls_pool":
         extra["penalties"] = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
     revision = METHOD_REVISIONS[job.method]
@@ -437,17 +444,19 @@ def execute(job: Job, layout: Layout, preset: str) -> str:
     th.set_num_threads(1)
     job_dir = layout.job_dir(job)
     os.makedirs(job_dir, exist_ok=True)
+    # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
+    expected_hash = settings_hash(job, preset)
     twin = finished_twin(job, layout)
     if twin is not None:
         with open(os.path.join(layout.job_dir(twin), "done.json")) as file:
             result = json.load(file)
+        source = result.get("same_as", twin.name)
         with open(os.path.join(job_dir, "log.txt"), "a") as log:
-            log.write(f"== {job.name}: {job.method} does not read the dataset; the result of {twin.name} copied\n")
-        result.update(job=asdict(job), settings_hash=settings_hash(job, preset), same_as=twin.name)
+            log.write(f"== {job.name}: {job.method} does not read the dataset; the result of {source} copied\n")
+        # No compute was spent here: the run's time stays with the job that ran it.
+        result.update(job=asdict(job), settings_hash=expected_hash, same_as=source, wall_s=0.0)
         _write_json(os.path.join(job_dir, "done.json"), result)
         return job.name
-    # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
-    expected_hash = settings_hash(job, preset)
     start = time.perf_counter()
     with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
@@ -685,6 +694,15 @@ def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
     return lines
 
 
+def default_variant(ablation: str, env_id: str, preset: str) -> str:
+    """The variant of ``ablation`` that is HiP3 as the preset configures it (its overrides are the preset's values)."""
+    settings = preset_settings(env_id, preset)
+    for name, overrides in ABLATIONS[ablation].items():
+        if all(settings.get(key) == value for key, value in overrides.items()):
+            return name
+    return next(iter(ABLATIONS[ablation]))
+
+
 def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str | None, command: str | None = None) -> None:
     """``REPORT.md`` with the summary table (best mean per row in bold), the budgets, and a learning-curve PNG per cell."""
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
@@ -704,8 +722,8 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
     else:
         table = summary_table(runs)
         lines += _markdown_table(table)
-        # An ablation weighs HiP3 as configured (each table's first variant) against its variants.
-        focus = "hip3" if ablation is None else f"hip3[{next(iter(ABLATIONS[ablation]))}]"
+        # An ablation weighs HiP3 as the preset configures it against its variants.
+        focus = "hip3" if ablation is None else f"hip3[{default_variant(ablation, runs['env'].iloc[0], preset)}]"
         lines += ["", *hip3_standing(table, focus)]
         # One evaluation of a few episodes is noisy (a Hopper policy that falls once scores near zero): the same
         # comparison on each seed's last three evaluations.

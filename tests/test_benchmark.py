@@ -12,6 +12,7 @@ from sb3_hip3.benchmark import (
     Job,
     Layout,
     collect_runs,
+    default_variant,
     execute,
     hip3_standing,
     is_done,
@@ -174,6 +175,7 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     assert execute(copy, layout, "smoke") == copy.name and is_done(copy, layout)
     done = json.load(open(os.path.join(layout.job_dir(copy), "done.json")))
     assert done["records"] == [record] and done["same_as"] == twin.name and done["job"]["dataset"] == "medium-replay"
+    assert done["wall_s"] == 0.0
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
 
 
@@ -193,7 +195,9 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     ablation = runs.assign(method=runs["method"].map({"hip3": "hip3[with pool]", "sac": "hip3[without pool]"}))
     write_report(Layout(str(tmp_path), None, "smoke"), ablation, "smoke", "pool")
     report = open(os.path.join(tmp_path, "REPORT.md")).read()
-    # An ablation's verdicts are about HiP3 as configured (the first variant) against its variants.
+    # An ablation's verdicts are about HiP3 as the preset configures it against its variants.
+    assert default_variant("k", "Hopper-v4", "mini") == "K=3" and default_variant("k", "Hopper-v4", "paper") == "K=5"
+    assert default_variant("psi", "Hopper-v4", "paper") == "psi=-0.999"
     assert (
         "## Where hip3[with pool] wins and where it loses" in report
         and f"Code revisions: hip3 {METHOD_REVISIONS['hip3']}." in report
