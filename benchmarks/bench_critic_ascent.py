@@ -21,6 +21,7 @@ r_hat - lambda u, stands in the ``Q_r`` column (it has no ``Q_u``).
 import argparse
 import io
 import os
+import shlex
 import sys
 
 import gymnasium as gym
@@ -59,13 +60,15 @@ def ascend(
     actor, learning_rate = model.policy.actor, model.learning_rate
     assert isinstance(learning_rate, float)
     optimizer = th.optim.Adam(actor.parameters(), lr=learning_rate)
+    # One random direction, walked k x learning rate far from the start at checkpoint k.
+    start = [parameter.detach().clone() for parameter in actor.parameters()]
+    signs = [th.as_tensor(rng.choice([-1.0, 1.0], size=tuple(p.shape)), dtype=p.dtype) for p in actor.parameters()]
     returns, done_steps = [], 0
     for step in checkpoints:
         if objective == "random":
             with th.no_grad():
-                for parameter in actor.parameters():
-                    signs = th.as_tensor(rng.choice([-1.0, 1.0], size=tuple(parameter.shape)), dtype=parameter.dtype)
-                    parameter.add_((step - done_steps) * learning_rate * signs)
+                for parameter, origin, sign in zip(actor.parameters(), start, signs):
+                    parameter.copy_(origin + step * learning_rate * sign)
         for _ in range(step - done_steps if objective != "random" else 0):
             obs = th.as_tensor(states[rng.integers(0, len(states), 256)])
             actions, log_prob = actor.action_log_prob(obs)
@@ -104,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         f"# Pure ascent on one objective from pool policies ({args.env}, critics fixed)",
         "",
-        "Command: `python benchmarks/bench_critic_ascent.py " + " ".join(sys.argv[1:] if argv is None else argv) + "`",
+        "Command: `python benchmarks/bench_critic_ascent.py " + shlex.join(sys.argv[1:] if argv is None else argv) + "`",
         "",
         f"Real return of {args.episodes} deterministic episodes (seeds 10000+) before and after k Adam steps.",
         "",
