@@ -86,6 +86,7 @@ _DYNA_KEYS = (
     "real_ratio",
 )  # fmt: skip
 _OFFLINE_BUDGET_KEYS = ("n_reference_vectors", "n_global_blocks", "n_local_blocks", "block_steps")
+_PEER_KEYS = ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS)
 #: The keys of HiP3's preset (hip3.yml) each method's jobs read, None for all: its settings hash covers these only, so
 #: an edit of HiP3's own keys does not rerun the baselines. The jobs read their settings through
 #: :func:`method_settings`, so a key missing here fails with a KeyError instead of going unhashed.
@@ -95,8 +96,8 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
     "sac": _SAC_KEYS,
     "mbpo": _SAC_KEYS + _DYNA_KEYS,
     "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size",),
-    "d3rlpy_calql": ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS),
-    "d3rlpy_iql": ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS),
+    "d3rlpy_calql": _PEER_KEYS,
+    "d3rlpy_iql": _PEER_KEYS,
 }
 RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
 #: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
@@ -497,12 +498,12 @@ def plan(
         variants = [("hip3", name, overrides) for name, overrides in ABLATIONS[ablation].items()]
     datasets, ensembles, offline, online, copies = [], [], [], [], []
     computed: set[tuple[Any, ...]] = set()
+    needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)
+    needs_model = any(method not in (*DATASET_FREE_METHODS, *PEER_METHODS) for method, _, _ in variants)
     for env_id, kind in cells:
-        needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)
         if needs_data and not os.path.exists(layout.dataset_path(env_id, kind)):
             datasets.append(Job("dataset", "", env_id, kind, 0))
         for seed in seeds:
-            needs_model = any(method not in (*DATASET_FREE_METHODS, *PEER_METHODS) for method, _, _ in variants)
             if needs_model:
                 ensembles.append(Job("ensemble", "", env_id, kind, seed))
             offline_keys = set()
