@@ -102,7 +102,14 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
 RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
 #: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
-    "bandit": {f"bandit={name}": {"bandit": name} for name in ("linucb", "best", "ucb", "ucb_tuned", "exp_weight")},
+    # The preset's bandit_kwargs are LinUCB's (omega, its learning rate); the other bandits run with their defaults.
+    "bandit": {
+        "bandit=linucb": {"bandit": "linucb"},
+        **{
+            f"bandit={name}": {"bandit": name, "bandit_kwargs": "dict()"}
+            for name in ("best", "ucb", "ucb_tuned", "exp_weight")
+        },
+    },
     "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
@@ -255,9 +262,9 @@ def settings_hash(job: Job, preset: str) -> str:
 
 def preset_settings(env_id: str, preset: str, overrides: Iterable[tuple[str, Any]] = ()) -> dict[str, Any]:
     """HiP3's preset hyper-parameters for ``env_id``: the budget every method is given."""
-    settings = load_hyperparams("hip3", env_id, preset=preset)
+    # Overrides are read like the YAML's values (a `*_kwargs` string becomes its dict), so jobs stay hashable.
+    settings = load_hyperparams("hip3", env_id, preset=preset, overrides=dict(overrides))
     settings.pop("policy", None)
-    settings.update(dict(overrides))
     if "n_reference_vectors" in dict(overrides):
         # Table 9: the offline budget is fixed and split evenly over the reference vectors.
         default_n = load_hyperparams("hip3", env_id, preset=preset)["n_reference_vectors"]

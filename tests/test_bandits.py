@@ -245,6 +245,9 @@ def test_make_bandit():
     assert make_bandit("linucb", N_ARMS, CONTEXT_DIM, omega=0.3).omega == 0.3
     with pytest.raises(ValueError, match="linucb, best, ucb, ucb_tuned, exp_weight"):
         make_bandit("thompson", N_ARMS, CONTEXT_DIM)
+    # LinUCB's omega is not UCB1's: the error names the stray key and what the bandit takes instead.
+    with pytest.raises(ValueError, match="'ucb' takes no argument omega; its arguments are c, seed"):
+        make_bandit("ucb", N_ARMS, CONTEXT_DIM, omega=1.0)
 
 
 @pytest.mark.parametrize(

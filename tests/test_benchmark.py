@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from sb3_hip3.benchmark import (
+    ABLATIONS,
     METHOD_REVISIONS,
     RUN_COLUMNS,
     Job,
@@ -19,11 +20,13 @@ from sb3_hip3.benchmark import (
     main,
     method_settings,
     plan,
+    preset_settings,
     run_benchmark,
     settings_hash,
     summary_table,
     write_report,
 )
+from sb3_hip3.hip3 import HiP3
 
 CELL = [("Hopper-v4", "random")]
 
@@ -81,6 +84,22 @@ def test_ablation_variants_share_the_offline_pool(tmp_path):
     refvec = plan("smoke", CELL, ("same",), (0,), ("hip3",), "refvec", layout)
     assert len([job for job in refvec[-2] if job.kind == "offline"]) == 3
     assert Job("online", "hip3", "Hopper-v4", "random", 0, "same").name == "online-hip3-hopper-random-same-seed0"
+
+
+@pytest.mark.parametrize("ablation", sorted(ABLATIONS))
+def test_every_ablation_variant_is_a_valid_hip3(ablation):
+    for name, overrides in ABLATIONS[ablation].items():
+        settings = preset_settings("Hopper-v4", "mini", tuple(sorted(overrides.items())))
+        settings.pop("n_timesteps")
+        hip3 = HiP3("Hopper-v4", **settings)
+        for key in overrides:
+            assert getattr(hip3, {"bandit": "bandit_name"}.get(key, key)) == settings[key], (name, key)
+    if ablation == "bandit":
+        # LinUCB keeps the preset's omega; the others run with their own defaults.
+        variants = ABLATIONS["bandit"].items()
+        resolved = {name: preset_settings("Hopper-v4", "mini", tuple(sorted(o.items()))) for name, o in variants}
+        assert resolved["bandit=linucb"]["bandit_kwargs"]["omega"] == 1.0
+        assert resolved["bandit=ucb"]["bandit_kwargs"] == {}
 
 
 def test_bad_arguments():

@@ -192,6 +192,9 @@ def test_bad_inputs(tmp_path, offline_hip3):
         HiP3("Hopper-v4", run_dir=str(tmp_path / "x"), **TINY_HIP3).learn_offline(cheetah)
     with pytest.raises(ValueError, match="exceeds"):
         HiP3("Hopper-v4", **{**TINY_HIP3, "n_online_policies": 5})
+    # Refused at construction, before any offline work is spent.
+    with pytest.raises(ValueError, match="takes no argument omega"):
+        HiP3("Hopper-v4", **{**TINY_HIP3, "bandit": "exp_weight", "bandit_kwargs": {"omega": 1.0}})
     too_many = HiP3("Hopper-v4", **{**TINY_HIP3, "n_online_policies": 4, "n_offline_policies": 4})
     too_many.pool = offline_hip3.pool.top_k(3)
     too_many.ensemble = offline_hip3.ensemble

@@ -9,6 +9,7 @@ contexts), ``update(arm, context, reward)`` and ``state_dict()`` / ``load_state_
 """
 
 import copy
+import inspect
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -444,4 +445,9 @@ def make_bandit(name: str, n_arms: int, context_dim: int, **kwargs: Any) -> Base
         bandit_class = BANDITS[name.lower()]
     except KeyError:
         raise ValueError(f"unknown bandit {name!r}; known bandits: {', '.join(BANDITS)}") from None
+    accepted = [key for key in inspect.signature(bandit_class).parameters if key not in ("n_arms", "context_dim")]
+    unknown = sorted(set(kwargs) - set(accepted))
+    if unknown:
+        # Each bandit has its own parameters: LinUCB's omega means nothing to UCB1, so say which ones apply.
+        raise ValueError(f"bandit {name!r} takes no argument {', '.join(unknown)}; its arguments are {', '.join(accepted)}")
     return bandit_class(n_arms, context_dim, **kwargs)

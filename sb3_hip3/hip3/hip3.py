@@ -158,6 +158,7 @@ class HiP3:
         self.topk_method, self.topk_rollouts, self.topk_horizon = topk_method, topk_rollouts, topk_horizon
         self.fqe_kwargs = dict(fqe_kwargs or {})
         self.bandit_name, self.bandit_kwargs = bandit, dict(bandit_kwargs or {})
+        make_bandit(bandit, 1, 0, **self.bandit_kwargs)  # a wrong name or argument fails here, not after the offline stage
         self.model_train_freq, self.model_retain_epochs = model_train_freq, model_retain_epochs
         self.online_rollout_length, self.online_rollout_batch_size = online_rollout_length, online_rollout_batch_size
         self.real_ratio = real_ratio
