@@ -533,6 +533,24 @@ def plan(
     return [stage for stage in (datasets, ensembles, offline, online, copies) if stage]
 
 
+def check_ablation(ablation: str, cells: Sequence[tuple[str, str]], preset: str) -> None:
+    """
+    Build every variant's HiP3 for each env of ``cells`` (cheap: no training), so a variant the preset cannot run
+    (K = 10 from a 4-policy `smoke` pool, say) is refused before any job starts, not after the offline stage.
+    """
+    problems = []
+    for env_id in sorted({env_id for env_id, _ in cells}):
+        for name, overrides in ABLATIONS[ablation].items():
+            settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
+            settings.pop("n_timesteps")
+            try:
+                HiP3(env_id, **settings)
+            except ValueError as error:
+                problems.append(f"{name} on {env_id}: {error}")
+    if problems:
+        raise ValueError(f"Ablation {ablation!r} cannot run at preset {preset!r}:\n" + "\n".join(problems))
+
+
 def run_benchmark(
     preset: str = "mini",
     out_dir: str = "benchmarks/results",
@@ -557,6 +575,8 @@ def run_benchmark(
         raise ValueError(f"Unknown methods {sorted(unknown)}: expected some of {', '.join(METHODS)}")
     if ablation is not None and ablation not in ABLATIONS:
         raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
+    if ablation is not None:
+        check_ablation(ablation, cells, preset)
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
     layout = Layout(root, data_dir, preset)
     if any(method in PEER_METHODS for method in methods):

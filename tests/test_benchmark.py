@@ -102,9 +102,13 @@ def test_every_ablation_variant_is_a_valid_hip3(ablation):
         assert resolved["bandit=ucb"]["bandit_kwargs"] == {}
 
 
-def test_bad_arguments():
+def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="Unknown methods"):
         run_benchmark("smoke", "unused", methods=("dreamer",))
+    # smoke keeps 4 offline policies: K = 5 and 10 are refused before any job runs.
+    with pytest.raises(ValueError, match=r"K=5 on Hopper-v4: n_online_policies \(5\) exceeds n_offline_policies \(4\)"):
+        run_benchmark("smoke", str(tmp_path), cells=CELL, ablation="k", progress_bar=False)
+    assert not os.path.exists(tmp_path / "smoke-ablation-k")
     with pytest.raises(SystemExit):
         main(["--only", "ant-random"])
 
