@@ -87,6 +87,19 @@ def ascend(
     return returns
 
 
+def write_table(lines: list[str], out: str | None, append: bool) -> None:
+    """Write the results ``lines`` to ``out`` atomically (after its current text with ``append``), or print them."""
+    if out is None:
+        print("\n".join(lines))
+        return
+    previous = ""
+    if append and os.path.exists(out):
+        with open(out) as file:
+            previous = file.read() + "\n"
+    with atomic_path(out) as tmp:
+        tmp.write_text(previous + "\n".join(lines) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="Hopper-v4")
@@ -139,15 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         updates = MOPO.load(path, device="cpu")._n_updates
         lines.append(f"| {label or path} | MOPO | {updates:,} | {before:.0f} | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
-    if args.out:
-        previous = ""
-        if args.append and os.path.exists(args.out):
-            with open(args.out) as file:
-                previous = file.read() + "\n"
-        with atomic_path(args.out) as tmp:
-            tmp.write_text(previous + "\n".join(lines) + "\n")
-    else:
-        print("\n".join(lines))
+    write_table(lines, args.out, args.append)
     return 0
 
 

@@ -28,13 +28,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch as th
-from bench_critic_ascent import real_return
+from bench_critic_ascent import real_return, write_table
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from sb3_hip3.common.io import atomic_path
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.mosaic import MOSAIC
@@ -154,15 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     for label, shift, floor, ent_coef in rows:
         lines.append(train_row(args, label, shift, floor, ent_coef))
         print(lines[-1], flush=True)
-    if args.out:
-        previous = ""
-        if args.append and os.path.exists(args.out):
-            with open(args.out) as file:
-                previous = file.read() + "\n"
-        with atomic_path(args.out) as tmp:
-            tmp.write_text(previous + "\n".join(lines) + "\n")
-    else:
-        print("\n".join(lines))
+    write_table(lines, args.out, args.append)
     return 0
 
 
