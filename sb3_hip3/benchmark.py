@@ -539,14 +539,16 @@ def check_ablation(ablation: str, cells: Sequence[tuple[str, str]], preset: str)
     (K = 10 from a 4-policy `smoke` pool, say) is refused before any job starts, not after the offline stage.
     """
     problems = []
-    for env_id in sorted({env_id for env_id, _ in cells}):
-        for name, overrides in ABLATIONS[ablation].items():
-            settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
-            settings.pop("n_timesteps")
-            try:
-                HiP3(env_id, **settings)
-            except ValueError as error:
-                problems.append(f"{name} on {env_id}: {error}")
+    # A run_dir of its own, or every HiP3 built here would leave an empty temporary folder behind.
+    with tempfile.TemporaryDirectory(prefix="hip3-check-") as run_dir:
+        for env_id in sorted({env_id for env_id, _ in cells}):
+            for name, overrides in ABLATIONS[ablation].items():
+                settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
+                settings.pop("n_timesteps")
+                try:
+                    HiP3(env_id, run_dir=run_dir, **settings)
+                except ValueError as error:
+                    problems.append(f"{name} on {env_id}: {error}")
     if problems:
         raise ValueError(f"Ablation {ablation!r} cannot run at preset {preset!r}:\n" + "\n".join(problems))
 

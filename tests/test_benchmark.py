@@ -87,11 +87,11 @@ def test_ablation_variants_share_the_offline_pool(tmp_path):
 
 
 @pytest.mark.parametrize("ablation", sorted(ABLATIONS))
-def test_every_ablation_variant_is_a_valid_hip3(ablation):
+def test_every_ablation_variant_is_a_valid_hip3(ablation, tmp_path):
     for name, overrides in ABLATIONS[ablation].items():
         settings = preset_settings("Hopper-v4", "mini", tuple(sorted(overrides.items())))
         settings.pop("n_timesteps")
-        hip3 = HiP3("Hopper-v4", **settings)
+        hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path), **settings)
         for key in overrides:
             assert getattr(hip3, {"bandit": "bandit_name"}.get(key, key)) == settings[key], (name, key)
     if ablation == "bandit":
