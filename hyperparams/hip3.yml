@@ -13,6 +13,10 @@ paper: &paper
   batch_size: 256
   gamma: 0.99
   tau: 0.005
+  # MOSAIC's target networks (Table 6(a)). A preset that cuts the offline updates per reference vector by a factor f
+  # multiplies it by f (at most 1), so the critics get Table 6's ~10 target time constants 1 / (tau (1 - gamma))
+  # before the switch; MOPO's offline stage, on the same budget, uses it too.
+  offline_tau: 0.005
   ent_coef: 'auto'
   max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
@@ -33,7 +37,9 @@ paper: &paper
   block_steps: 1000               # Te, in model VecEnv steps; one gradient update each ("updates per step 1")
   n_offline_policies: 100         # K_off: every policy Alg. 1 produces
   offline_rollout_batch_size: 50  # parallel model rollouts (the model VecEnv's n_envs)
-  kappa: 1.5                      # not in Table 6: temperature of u_hat = exp(-u / kappa), P3's value
+  # Not in Table 6: temperature of u_hat = exp(-u / kappa). 'auto': median u_hat 0.5 on the dataset, whatever the
+  # env's units of u (benchmarks/results/uncertainty.md; P3's fixed 1.5 saturates u_hat on HalfCheetah).
+  kappa: 'auto'
   # Table 6(a) literally. On the paper's cosine scale it never binds (cos(J, v) >= 0 for objectives in [0, 1]^2), so
   # the correction stage never runs; MOSAIC's default and the mini / smoke presets use cos(10 deg) = 0.985 instead
   # (README, "MOSAIC").
@@ -74,17 +80,38 @@ Walker2d-v4:
   offline_rollout_length: 1
   gradient_steps: 20
 
+# Hours on 2 CPU cores: the largest budget these machines afford for the Hopper cells. Offline: 5 x (36 + 2 x 2) x 1000
+# = 200,000 MOSAIC updates (40,000 per vector, 1/5 of Table 6's: offline_tau x 5) and 20 policies; online: 30,000 real
+# steps with 5 updates each.
+midi:
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
+  n_global_blocks: 36
+  n_local_blocks: 2
+  block_steps: 1000
+  n_offline_policies: 20
+  offline_tau: 0.025
+  constraint_threshold: 0.985     # cos(10 deg), see the paper block
+  n_timesteps: 30000
+  n_online_policies: 3
+  topk_horizon: 100               # 20 policies x 100 steps: 7% of the budget
+  fqe_kwargs: "dict(n_steps=1000)"
+  model_train_freq: 1000
+  online_rollout_batch_size: 10000
+  gradient_steps: 5
+
 # Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
-# updates and 10 policies; online: 10,000 real steps with 5 updates each.
+# updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50) and 10 policies; online: 10,000 real steps with 5
+# updates each. The online tau stays SAC's: 50,000 online updates are SAC's usual regime for it.
 mini:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
-  model_fit_kwargs: "dict(max_epochs=20)"
   model_eval_horizon: 50
   n_global_blocks: 18
   n_local_blocks: 1
   block_steps: 200
   n_offline_policies: 10
+  offline_tau: 0.25
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_model_eval_rollouts: 20
   n_timesteps: 10000
@@ -101,7 +128,6 @@ mini:
 smoke:
   policy_kwargs: "dict(net_arch=[32, 32])"
   ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
-  model_fit_kwargs: "dict(max_epochs=5)"
   model_eval_horizon: 10
   batch_size: 32
   n_reference_vectors: 2
@@ -109,6 +135,7 @@ smoke:
   n_local_blocks: 1
   block_steps: 25
   n_offline_policies: 4
+  offline_tau: 1.0                # 100 updates per vector: the factor 2,000 capped at 1 (no target lag)
   offline_rollout_batch_size: 10
   constraint_threshold: 0.985
   n_model_eval_rollouts: 4

@@ -15,6 +15,7 @@ paper: &paper
   batch_size: 256
   gamma: 0.99
   tau: 0.005
+  offline_tau: 0.005              # hip3.yml's: scaled up by each preset as the offline budget is scaled down
   ent_coef: 'auto'
   max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
@@ -29,7 +30,7 @@ paper: &paper
   block_steps: 1000
   n_offline_policies: 100
   offline_rollout_batch_size: 50
-  kappa: 1.5                      # only scores the snapshots' J_u = model rollouts of exp(-u / kappa)
+  kappa: 'auto'                   # only scores the snapshots' J_u = model rollouts of exp(-u / kappa), as HiP3's
   n_model_eval_rollouts: 50
 
   # ---- online stage, as HiP3's
@@ -64,12 +65,30 @@ Walker2d-v4:
   offline_rollout_length: 1
   gradient_steps: 20
 
+# hip3.yml's midi: offline 5 x (36 + 2 x 2) x 1000 = 200,000 SAC updates and 20 policies; online 30,000 real steps with
+# 5 updates each.
+midi:
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
+  n_global_blocks: 36
+  n_local_blocks: 2
+  block_steps: 1000
+  n_offline_policies: 20
+  offline_tau: 0.025
+  n_timesteps: 30000
+  n_online_policies: 3
+  topk_horizon: 100
+  fqe_kwargs: "dict(n_steps=1000)"
+  model_train_freq: 1000
+  online_rollout_batch_size: 10000
+  gradient_steps: 5
+
 # hip3.yml's mini: offline 5 x (18 + 2 x 1) x 200 = 20,000 SAC updates and 10 policies; online 10,000 real steps with 5
 # updates each. The paper's five penalties.
 mini:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
-  model_fit_kwargs: "dict(max_epochs=20)"
+  model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   model_eval_horizon: 50
   n_global_blocks: 18
   n_local_blocks: 1
@@ -85,19 +104,20 @@ mini:
   gradient_steps: 5
   eval_freq: 1000
   n_eval_episodes: 10
+  offline_tau: 0.25
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.
 smoke:
   policy_kwargs: "dict(net_arch=[32, 32])"
   ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
-  model_fit_kwargs: "dict(max_epochs=5)"
   model_eval_horizon: 10
   batch_size: 32
   penalties: [0.0, 5.0]
   n_global_blocks: 2
   n_local_blocks: 1
   block_steps: 25
+  offline_tau: 1.0
   n_offline_policies: 4
   offline_rollout_batch_size: 10
   n_model_eval_rollouts: 4

@@ -55,7 +55,7 @@ mini:
   n_timesteps: 10000
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
-  model_fit_kwargs: "dict(max_epochs=20)"
+  model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   learning_starts: 1000
   gradient_steps: 5
   model_train_freq: 1000
@@ -64,12 +64,22 @@ mini:
   eval_freq: 1000
   n_eval_episodes: 10
 
+# hip3.yml's midi budget: 30,000 real steps with 5 updates each.
+midi:
+  n_timesteps: 30000
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
+  learning_starts: 1000
+  gradient_steps: 5
+  model_train_freq: 1000
+  rollout_batch_size: 10000
+  model_retain_epochs: 5
+
 # hip3.yml's smoke budget (seconds, for tests): 300 real steps with 1 update each, 100 model rollouts every 100 steps.
 smoke:
   n_timesteps: 300
   policy_kwargs: "dict(net_arch=[32, 32])"
   ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
-  model_fit_kwargs: "dict(max_epochs=5)"
   batch_size: 32
   learning_starts: 100
   gradient_steps: 1

@@ -29,6 +29,7 @@ paper: &paper
   # ---- offline: MOPO
   offline_rollout_batch_size: 50
   offline_updates: 1000000         # 5 x (180 + 2 x 10) x 1000
+  offline_tau: 0.005               # hip3.yml's: scaled up by each preset as the offline budget is scaled down
 
   # ---- online: MBPO, as mbpo.yml
   learning_starts: 0
@@ -54,13 +55,26 @@ Walker2d-v4:
   gradient_steps: 20
   rollout_schedule: [20, 100, 1, 1]
 
+# hip3.yml's midi budget: offline 5 x (36 + 2 x 2) x 1000 = 200,000 updates; online 30,000 real steps with 5 updates each.
+midi:
+  n_timesteps: 30000
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
+  offline_updates: 200000
+  offline_tau: 0.025
+  gradient_steps: 5
+  model_train_freq: 1000
+  rollout_batch_size: 10000
+  model_retain_epochs: 5
+
 # hip3.yml's mini budget: offline 5 x (18 + 2 x 1) x 200 = 20,000 updates; online 10,000 real steps with 5 updates each.
 mini:
   n_timesteps: 10000
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
-  model_fit_kwargs: "dict(max_epochs=20)"
+  model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   offline_updates: 20000
+  offline_tau: 0.25
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
@@ -73,10 +87,10 @@ smoke:
   n_timesteps: 300
   policy_kwargs: "dict(net_arch=[32, 32])"
   ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32), uncertainty='aleatoric')"
-  model_fit_kwargs: "dict(max_epochs=5)"
   batch_size: 32
   offline_rollout_batch_size: 10
   offline_updates: 200
+  offline_tau: 1.0
   gradient_steps: 1
   model_train_freq: 100
   rollout_batch_size: 100

@@ -31,6 +31,12 @@ mini:
   learning_starts: 1000
   gradient_steps: 5
 
+midi:
+  n_timesteps: 30000
+  policy_kwargs: "dict(net_arch=[128, 128])"
+  learning_starts: 1000
+  gradient_steps: 5
+
 smoke:
   n_timesteps: 300
   policy_kwargs: "dict(net_arch=[32, 32])"

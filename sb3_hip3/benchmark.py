@@ -27,7 +27,7 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -45,14 +45,16 @@ import sb3_hip3  # noqa: F401  (registers the novel envs)
 from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
-from sb3_hip3.common.evaluation import EvaluationCallback, evaluation_seed
+from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.data import DATASET_KINDS, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
+from sb3_hip3.hip3.diagnostics import POOL_COLUMNS, pool_table
 from sb3_hip3.peers import ensure_d3rlpy_venv, run_d3rlpy
 
 METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool", "d3rlpy_calql", "d3rlpy_iql")
@@ -76,7 +78,7 @@ FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walke
 #: method computes, so that its finished results are recomputed rather than reported next to new ones. A change in
 #: code several methods run raises each of them: the Dyna engine (hip3, ls_pool, mbpo, mopo_mbpo), the evaluation
 #: (``EvaluationCallback``, ``evaluation_seed``: all of them).
-METHOD_REVISIONS = {"hip3": 2, "ls_pool": 2, "sac": 2, "mbpo": 2, "mopo_mbpo": 2, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
+METHOD_REVISIONS = {"hip3": 3, "ls_pool": 3, "sac": 2, "mbpo": 2, "mopo_mbpo": 3, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
 _SAC_KEYS = (
     "learning_rate", "batch_size", "gamma", "tau", "policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq",
     "n_eval_episodes",
@@ -95,10 +97,15 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
     "ls_pool": None,
     "sac": _SAC_KEYS,
     "mbpo": _SAC_KEYS + _DYNA_KEYS,
-    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size",),
+    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size", "offline_tau"),
     "d3rlpy_calql": _PEER_KEYS,
     "d3rlpy_iql": _PEER_KEYS,
 }
+#: Methods that start online from an offline policy, whose first online steps ``switch.csv`` follows.
+SWITCH_METHODS = ("hip3", "mopo_mbpo")
+SWITCH_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score")
+#: Real same-task episodes per pool policy in ``pools.csv``.
+POOL_EPISODES = 5
 RUN_COLUMNS = ("method", "env", "dataset", "task", "seed", "online_steps", "normalized_score", "return", "wall_s")
 #: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
@@ -338,11 +345,14 @@ def run_ensemble_job(job: Job, layout: Layout, preset: str) -> None:
     ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
 
 
-def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
+def run_offline_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]] | None:
+    """The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``)."""
     dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
     if job.method in ("hip3", "ls_pool"):
-        _hip3(job, layout, preset).learn_offline(dataset)
-        return
+        hip3 = _hip3(job, layout, preset).learn_offline(dataset)
+        assert hip3.pool is not None
+        seed = evaluation_seed(job.seed)
+        return pool_table(hip3.pool, job.env_id, n_episodes=POOL_EPISODES, seed=seed, algorithm=hip3.pool_algorithm)
     # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
     settings = method_settings(job, preset)
     key = (env_family(job.env_id), job.dataset)
@@ -356,11 +366,14 @@ def run_offline_job(job: Job, layout: Layout, preset: str) -> None:
     model_env = ModelEnvVecEnv(
         ensemble, dataset.observations, env_id=job.env_id, horizon=horizon, n_envs=n_envs, seed=job.seed
     )
-    mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **_sac_kwargs(settings, job.seed))
+    # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
+    sac_kwargs = {**_sac_kwargs(settings, job.seed), "tau": settings["offline_tau"]}
+    mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **sac_kwargs)
     mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
     # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
     mopo.learn(offline_updates(settings) * n_envs, log_interval=max(1, 4_000 // horizon))
     _atomic_save(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
+    return None
 
 
 def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]]:
@@ -418,6 +431,7 @@ def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]
         settings["eval_freq"],
         settings["n_eval_episodes"],
         eval_seed=evaluation_seed(job.seed),
+        switch_steps=SWITCH_STEPS if job.method == "mopo_mbpo" else (),
     )
     model.learn(settings["n_timesteps"], callback=evaluation)
     return evaluation.records
@@ -606,7 +620,7 @@ def run_benchmark(
                 break
     bar.close()
     runs = collect_runs(layout)
-    write_report(layout, runs, preset, ablation, command)
+    write_report(layout, runs, preset, ablation, command, pools=collect_pools(layout), switch=collect_switch(layout))
     if failures:
         raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures))
     return runs
@@ -615,9 +629,8 @@ def run_benchmark(
 # ====================================================================== results
 
 
-def collect_runs(layout: Layout) -> pd.DataFrame:
-    """Every evaluation of every finished online job, written to ``runs.csv`` (atomically)."""
-    rows = []
+def _finished_results(layout: Layout, kind: str) -> Iterator[dict[str, Any]]:
+    """The ``done.json`` of every finished job of ``kind`` run with this checkout's settings, by job name."""
     jobs_dir = os.path.join(layout.root, "jobs")
     for name in sorted(os.listdir(jobs_dir)) if os.path.isdir(jobs_dir) else []:
         done = os.path.join(jobs_dir, name, "done.json")
@@ -628,8 +641,88 @@ def collect_runs(layout: Layout) -> pd.DataFrame:
         job = result["job"]
         # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report.
         overrides = tuple((key, value) for key, value in job["overrides"])
-        if job["kind"] != "online" or not is_done(Job(**{**job, "overrides": overrides}), layout):
+        if job["kind"] == kind and is_done(Job(**{**job, "overrides": overrides}), layout):
+            yield result
+
+
+def _write_csv(layout: Layout, table: pd.DataFrame, name: str) -> None:
+    os.makedirs(layout.root, exist_ok=True)
+    with atomic_path(os.path.join(layout.root, name)) as tmp:
+        table.to_csv(tmp, index=False)
+
+
+def collect_pools(layout: Layout) -> pd.DataFrame:
+    """One row per pool policy of every finished HiP3 / LS-pool offline job, written to ``pools.csv``."""
+    rows = []
+    for result in _finished_results(layout, "offline"):
+        job = result["job"]
+        for record in result["records"]:
+            rows.append(
+                {"method": job["method"], "env": job["env_id"], "dataset": job["dataset"], "seed": job["seed"], **record}
+            )
+    pools = pd.DataFrame(rows, columns=["method", "env", "dataset", "seed", *POOL_COLUMNS])
+    _write_csv(layout, pools, "pools.csv")
+    return pools
+
+
+def collect_switch(layout: Layout) -> pd.DataFrame:
+    """
+    ``switch.csv``: the score of every fine-tuned method at the switch (learner step 0, before any update) and at the
+    :data:`~sb3_hip3.common.evaluation.SWITCH_STEPS` after it; ``online_steps`` counts from the switch (HiP3's top-K
+    rollouts, which update nothing, come before it).
+    """
+    rows = []
+    points = {0, *SWITCH_STEPS}
+    for result in _finished_results(layout, "online"):
+        job = result["job"]
+        if job["method"] not in SWITCH_METHODS:
             continue
+        method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
+        for record in result["records"]:
+            if record.get("learner_steps") in points:
+                cell = {key: job[key] for key in ("dataset", "task", "seed")}
+                rows.append({"method": method, "env": job["env_id"], **cell, "online_steps": record["learner_steps"],
+                             "normalized_score": record["normalized_score"]})  # fmt: skip
+    switch = pd.DataFrame(rows, columns=list(SWITCH_COLUMNS))
+    _write_csv(layout, switch, "switch.csv")
+    return switch
+
+
+def pool_summary(pools: pd.DataFrame) -> pd.DataFrame:
+    """
+    Per pool (method, env, dataset, seed): its size, the Spearman correlation of J_r with v1 (do the reference vectors
+    steer?), the range of real returns (do the policies differ?) and the critics' ``Q_r(s0)`` over the real
+    discounted return (are they right at the switch? 1 is exact).
+    """
+    rows = []
+    for (method, env, dataset, seed), pool in pools.groupby(["method", "env", "dataset", "seed"]):
+        rows.append(
+            {
+                "method": method, "env": env, "dataset": dataset, "seed": seed, "policies": len(pool),
+                "spearman(v1, J_r)": round(float(pool["v1"].corr(pool["J_r"], method="spearman")), 2),
+                "real return min": round(float(pool["real_return"].min()), 1),
+                "real return max": round(float(pool["real_return"].max()), 1),
+                "Q_r(s0) / discounted return": round(float((pool["q_r_s0"] / pool["discounted_return"]).median()), 2),
+            }
+        )  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def switch_summary(switch: pd.DataFrame) -> pd.DataFrame:
+    """Mean normalized score over seeds at each step after the switch, and its lowest share of the step-0 score."""
+    table = switch.pivot_table(
+        index=["method", "env", "dataset", "task"], columns="online_steps", values="normalized_score", aggfunc="mean"
+    )
+    start = table[0] if 0 in table.columns else np.nan
+    table["lowest / step 0"] = (table.drop(columns=[0], errors="ignore").min(axis=1) / start).round(2)
+    return table.round(1).reset_index()
+
+
+def collect_runs(layout: Layout) -> pd.DataFrame:
+    """Every evaluation of every finished online job, written to ``runs.csv`` (atomically)."""
+    rows = []
+    for result in _finished_results(layout, "online"):
+        job = result["job"]
         method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
         for record in result["records"]:
             rows.append(
@@ -646,11 +739,7 @@ def collect_runs(layout: Layout) -> pd.DataFrame:
                 }
             )
     runs = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
-    os.makedirs(layout.root, exist_ok=True)
-    fd, tmp_path = tempfile.mkstemp(dir=layout.root, suffix=".tmp")
-    with os.fdopen(fd, "w") as file:
-        runs.to_csv(file, index=False)
-    os.replace(tmp_path, os.path.join(layout.root, "runs.csv"))
+    _write_csv(layout, runs, "runs.csv")
     return runs
 
 
@@ -682,6 +771,12 @@ def _markdown_table(table: pd.DataFrame) -> list[str]:
             entries.append(f"**{text}**" if row["mean"].iloc[0] == best and len(cell) > 1 else text)
         lines.append(f"| {env} | {dataset} | {task} | " + " | ".join(entries) + " |")
     return lines
+
+
+def _plain_table(table: pd.DataFrame) -> list[str]:
+    """A data frame as a markdown table, values as they are."""
+    lines = ["| " + " | ".join(str(column) for column in table.columns) + " |", "|" + "---|" * len(table.columns)]
+    return lines + ["| " + " | ".join(str(value) for value in row) + " |" for row in table.itertuples(index=False)]
 
 
 def _mean_std(row: pd.Series) -> str:
@@ -733,8 +828,19 @@ def default_variant(ablation: str, env_id: str, preset: str) -> str:
     return next(iter(ABLATIONS[ablation]))
 
 
-def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str | None, command: str | None = None) -> None:
-    """``REPORT.md`` with the summary table (best mean per row in bold), the budgets, and a learning-curve PNG per cell."""
+def write_report(
+    layout: Layout,
+    runs: pd.DataFrame,
+    preset: str,
+    ablation: str | None,
+    command: str | None = None,
+    pools: pd.DataFrame | None = None,
+    switch: pd.DataFrame | None = None,
+) -> None:
+    """
+    ``REPORT.md`` with the summary table (best mean per row in bold), the pools' and the switch's summaries, the
+    budgets, and a learning-curve PNG per cell.
+    """
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
     if command:
         lines += [f"Command: `{command}`", ""]
@@ -761,6 +867,12 @@ def write_report(layout: Layout, runs: pd.DataFrame, preset: str, ablation: str 
         lines += _markdown_table(summary_table(runs, last=3))
         lines += ["", *hip3_standing(summary_table(runs, last=3), focus)[2:]]
         _plot_curves(layout, runs)
+    if pools is not None and not pools.empty:
+        lines += ["", "## The pools at the switch (`pools.csv`)", ""]
+        lines += _plain_table(pool_summary(pools))
+    if switch is not None and not switch.empty:
+        lines += ["", "## The first online steps (`switch.csv`: mean normalized score over seeds, steps after the switch)", ""]
+        lines += _plain_table(switch_summary(switch))
     env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
     preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))
     rows = (

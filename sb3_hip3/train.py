@@ -37,6 +37,7 @@ from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
+from sb3_hip3.hip3.scale import dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
 
 ALGOS = ("hip3", "mosaic", "sac", "mbpo", "mopo_mbpo", "ls_pool")
@@ -254,7 +255,10 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     model_env = ModelEnvVecEnv(
         ensemble, dataset.observations, env_id=args.env, horizon=rollout_length, n_envs=rollout_batch_size, seed=args.seed
     )
-    hyperparams.setdefault("reward_bounds", (float(dataset.rewards.min()), float(dataset.rewards.max())))
+    kappa, scale = dataset_objective_scale(ensemble, dataset, hyperparams.get("gamma", 0.99), hyperparams.get("kappa", 1.5))
+    hyperparams.update(kappa=kappa)
+    for key in ("reward_bounds", "utility_bounds", "horizon"):
+        hyperparams.setdefault(key, getattr(scale, key))
     model = MOSAIC(policy, model_env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
     model.set_logger(configure(folder, _log_formats(args.verbose)))
     # The real env only measures the learning curve; MOSAIC itself learns from the model alone.
@@ -309,6 +313,7 @@ def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folde
     rollout_length = hyperparams.pop("offline_rollout_length")
     rollout_batch_size = hyperparams.pop("offline_rollout_batch_size")
     penalty_coef = hyperparams.pop("penalty_coef")
+    offline_tau = hyperparams.pop("offline_tau", None)
     ensemble_kwargs = hyperparams.pop("ensemble_kwargs", {})
     env = gym.make(args.env)
     assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
@@ -321,6 +326,8 @@ def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folde
         ensemble, dataset.observations, env_id=args.env, horizon=rollout_length, n_envs=rollout_batch_size, seed=args.seed
     )
     sac_kwargs = {key: hyperparams[key] for key in MOPO_SAC_KEYS if key in hyperparams}
+    if offline_tau is not None:
+        sac_kwargs["tau"] = offline_tau
     common = {"seed": args.seed, "device": args.device, "verbose": args.verbose}
     mopo = MOPO(policy, model_env, penalty_coef=penalty_coef, **sac_kwargs, **common)
     # As HiP3's offline jobs: no stdout tables (SB3 dumps every 4 of the many short model episodes), a progress bar.

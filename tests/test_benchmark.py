@@ -26,6 +26,7 @@ from sb3_hip3.benchmark import (
     summary_table,
     write_report,
 )
+from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.hip3 import HiP3
 
 CELL = [("Hopper-v4", "random")]
@@ -59,6 +60,18 @@ def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
     assert "| Hopper-v4 | random | same |" in report and "**" in report and "online env steps" in report
     assert "## Where hip3 wins and where it loses" in report and "hip3 has the best mean in" in report
     assert sorted(os.listdir(os.path.join(root, "curves"))) == ["hopper-random-novel.png", "hopper-random-same.png"]
+    # pools.csv: one row per policy of the one HiP3 pool, its front marked as the non-dominated (J_r, J_u).
+    pools = pd.read_csv(os.path.join(root, "pools.csv"))
+    assert len(pools) == 4 and set(pools["method"]) == {"hip3"} and (pools["real_return"] > 0).all()
+    front = pools[["J_r", "J_u"]].to_numpy()
+    assert list(pools["on_front"]) == non_dominated_mask(front).tolist()
+    assert pools["q_r_s0"].notna().all() and (pools["discounted_return"] <= pools["real_return"] + 1e-9).all()
+    # switch.csv: the fine-tuned methods at the switch and 100 and 250 steps after it; SAC starts from scratch.
+    switch = pd.read_csv(os.path.join(root, "switch.csv"))
+    assert set(switch["method"]) == {"hip3", "mopo_mbpo"}
+    for _, group in switch.groupby(["method", "task"]):
+        assert {0, 100, 250} <= set(group["online_steps"])
+    assert "## The pools at the switch" in report and "## The first online steps" in report
 
     # A second run finds everything done and reruns nothing.
     stamps = done_stamps(root)

@@ -10,6 +10,7 @@ from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_hip3.common.bandits import make_bandit
+from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
@@ -144,8 +145,11 @@ def test_finetune_budget_counts_the_top_k_rollouts(offline_hip3, tmp_path):
     assert CountingWrapper.steps == 250
     steps = [record["online_steps"] for record in offline_hip3.evaluations]
     assert steps[0] == offline_hip3.topk_steps and steps[-1] == 250
-    # In between, the evaluation grid is the budget's (multiples of eval_freq), whatever the top-K rollouts used.
-    assert all(step % 100 == 0 for step in steps[1:-1]) and len(steps) >= 3
+    # In between, the evaluation grid is the budget's (multiples of eval_freq), whatever the top-K rollouts used, plus
+    # the points counted from the switch (learner steps 100, 250, ...).
+    on_switch = {record["online_steps"] for record in offline_hip3.evaluations if record["learner_steps"] in SWITCH_STEPS}
+    assert all(step % 100 == 0 or step in on_switch for step in steps[1:-1]) and len(steps) >= 3
+    assert any(step % 100 == 0 and step not in on_switch for step in steps[1:-1])
     probabilities = offline_hip3.bandit_probabilities
     assert probabilities.shape == (250 - offline_hip3.topk_steps, 2)
     np.testing.assert_allclose(probabilities.sum(axis=1), 1.0, rtol=1e-6)
@@ -315,3 +319,39 @@ def test_finished_offline_jobs_are_not_reopened(offline_hip3, hopper_dataset):
     # The online jobs of a benchmark call learn_offline on the shared pool: its training logs must survive that.
     assert (os.stat(logs).st_mtime_ns, os.path.getsize(logs)) == (stamp, size) and size > 0
     assert [entry.name for entry in again.pool] == [entry.name for entry in offline_hip3.pool]
+
+
+def test_every_reference_vector_reads_one_objective_scale_from_the_data(offline_hip3, hopper_dataset, tmp_path):
+    scale, kappa = offline_hip3.objective_scale, offline_hip3.kappa_value
+    # kappa="auto": the median u_hat of the dataset's transitions under the fitted model is 0.5.
+    u = offline_hip3.ensemble.predict(hopper_dataset.observations, hopper_dataset.actions, deterministic=True)[2]
+    assert np.median(np.exp(-u / kappa)) == pytest.approx(0.5, abs=0.02)
+    assert scale.reward_bounds[0] < np.median(hopper_dataset.rewards) < scale.reward_bounds[1]
+    assert scale.horizon == pytest.approx(1 / (1 - 0.99 * (1 - hopper_dataset.terminals.mean())), rel=0.05)
+    for entry in offline_hip3.pool:
+        model = entry.load_model("cpu")
+        assert model.kappa == kappa and model.current_objective_scale() == scale, entry.name
+    path = tmp_path / "hip3.zip"
+    offline_hip3.save(path)
+    loaded = HiP3.load(path, device="cpu", run_dir=str(tmp_path / "run"))
+    assert loaded.objective_scale == scale and loaded.kappa_value == kappa
+    np.testing.assert_allclose(loaded.normalized_pool_objectives(), offline_hip3.normalized_pool_objectives())
+
+
+def test_kappa_must_be_auto_or_positive():
+    with pytest.raises(ValueError, match="kappa"):
+        HiP3("Hopper-v4", kappa=-1.0, **{k: v for k, v in TINY_HIP3.items() if k != "seed"})
+
+
+def test_online_loop_trains_only_the_arm_that_acted_and_evaluates_at_the_switch(offline_hip3):
+    offline_hip3.finetune("Hopper-v4", total_timesteps=400)
+    learner_steps = 400 - offline_hip3.topk_steps
+    # One bandit decision per real step after the top-K selection (lines 22-23).
+    assert offline_hip3.bandit_probabilities.shape == (learner_steps, TINY_HIP3["n_online_policies"])
+    # Line 27: the acting arm alone gets gradient_steps updates per real step, and every update is counted.
+    assert offline_hip3.arm_updates.sum() == TINY_HIP3["gradient_steps"] * learner_steps
+    # Evaluated before the first update (learner step 0) and 100 and 250 steps after the switch, off the eval grid.
+    steps = {record["learner_steps"] for record in offline_hip3.evaluations}
+    assert {0, 100, 250} <= steps
+    first = offline_hip3.evaluations[0]
+    assert first["learner_steps"] == 0 and first["online_steps"] == offline_hip3.topk_steps

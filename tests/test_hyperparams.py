@@ -215,7 +215,7 @@ def test_string_kwargs_are_parsed():
     assert parse_kwargs("dict(activation_fn=nn.ReLU)")["activation_fn"] is nn.ReLU
     for algo in ("mbpo", "mopo_mbpo"):
         params = load_hyperparams(algo, "Walker2d-v4", "smoke", overrides={"replay_buffer_kwargs": "dict(real_ratio=0.1)"})
-        assert params["model_fit_kwargs"] == {"max_epochs": 5}
+        assert params["model_fit_kwargs"] == {"max_epochs": None}
         assert params["replay_buffer_kwargs"] == {"real_ratio": 0.1}
     assert load_hyperparams("ls_pool", "Hopper-v4", "mini")["bandit_kwargs"] == {"omega": 1.0, "learning_rate": 0.1}
 
@@ -348,3 +348,38 @@ def test_allowed_keys_follow_the_constructors():
     assert ls_pool_arguments == {"penalties"}
     assert set(hp.REFERENCE_VECTOR_KEYS) <= hip3_arguments
     assert hp.ALLOWED_KEYS["ls_pool"] == set(HIP3_KEYS) - set(hp.REFERENCE_VECTOR_KEYS) | ls_pool_arguments
+
+
+@pytest.mark.parametrize("preset", [p for p in PRESETS if p != "paper"])
+@pytest.mark.parametrize("env_id", BASE_ENVS)
+def test_scaled_presets_scale_the_offline_target_update_with_the_budget(env_id, preset):
+    # Table 6 gives each reference vector (Tg + 2 Tl) Te updates at tau = 0.005; a preset with f times fewer updates per
+    # vector must move its target networks f times faster (at most tau = 1), and MOPO on HiP3's budget the same.
+    def per_vector(params):
+        return (params["n_global_blocks"] + 2 * params["n_local_blocks"]) * params["block_steps"]
+
+    paper, scaled = load_hyperparams("hip3", env_id), load_hyperparams("hip3", env_id, preset)
+    expected = min(1.0, paper["offline_tau"] * per_vector(paper) / per_vector(scaled))
+    assert scaled["offline_tau"] == pytest.approx(expected)
+    ls_pool = load_hyperparams("ls_pool", env_id, preset)
+    assert ls_pool["offline_tau"] == pytest.approx(expected) and per_vector(ls_pool) == per_vector(scaled)
+    mopo = load_hyperparams("mopo_mbpo", env_id, preset)
+    mopo_paper = load_hyperparams("mopo_mbpo", env_id)
+    n = scaled["n_reference_vectors"]
+    assert mopo["offline_updates"] == n * per_vector(scaled)
+    mopo_factor = mopo_paper["offline_updates"] / mopo["offline_updates"]
+    assert mopo["offline_tau"] == pytest.approx(min(1.0, mopo_paper["offline_tau"] * mopo_factor))
+    mosaic = load_hyperparams("mosaic", env_id, preset)
+    assert mosaic["tau"] == pytest.approx(expected)
+    # No preset caps the model fit: every ensemble trains until early stopping.
+    for algo in ("hip3", "ls_pool", "mbpo", "mopo_mbpo"):
+        assert load_hyperparams(algo, env_id, preset)["model_fit_kwargs"].get("max_epochs") is None, algo
+
+
+def test_midi_budget():
+    midi = load_hyperparams("hip3", "Hopper-v4", "midi")
+    offline = midi["n_reference_vectors"] * (midi["n_global_blocks"] + 2 * midi["n_local_blocks"]) * midi["block_steps"]
+    assert offline >= 200_000 and midi["n_timesteps"] >= 30_000
+    for algo in ("sac", "mbpo", "mopo_mbpo", "ls_pool"):
+        params = load_hyperparams(algo, "Hopper-v4", "midi")
+        assert params["n_timesteps"] == midi["n_timesteps"] and params["gradient_steps"] == midi["gradient_steps"], algo

@@ -19,6 +19,8 @@ def make_mosaic(reference_vector=(0.5, 0.5), **kwargs) -> MOSAIC:
     kwargs = {
         "gamma": 0.0,
         "reward_bounds": (-1.0, 1.0),
+        "utility_bounds": (0.0, 1.0),
+        "horizon": 1.0,
         "learning_starts": 64,
         "batch_size": 64,
         "ent_coef": "auto_0.1",
@@ -160,16 +162,47 @@ def test_logger_keys():
         assert np.isfinite(model.logger.name_to_value[f"train/{key}"]), key
 
 
-def test_tracked_reward_bounds_follow_the_buffer():
-    model = make_mosaic(reward_bounds=None)
+def test_estimated_objective_scale_follows_the_buffer():
+    model = make_mosaic(reward_bounds=None, utility_bounds=None, horizon=None, gamma=0.99)
     model.learn(300)
-    low, high = model._current_reward_bounds()
-    assert -1.0 <= low < -0.5 and 0.5 < high <= 1.0
-    assert model.tracked_reward_bounds == (low, high)
+    scale = model.current_objective_scale()
+    # Rewards a in [-1, 1] and u_hat = exp(-1.5 (a + 1) / 1.5) in [e^-2, 1]: the 5% / 95% quantiles lie inside.
+    assert -1.0 <= scale.reward_bounds[0] < -0.5 and 0.5 < scale.reward_bounds[1] <= 1.0
+    assert np.exp(-2.0) <= scale.utility_bounds[0] < 0.3 and 0.6 < scale.utility_bounds[1] <= 1.0
+    # Every episode ends after one step: the discounted episode length is 1, not 1 / (1 - gamma) = 100.
+    assert scale.horizon == pytest.approx(1.0)
+    assert model.objective_scale == scale
+    # Given parts stay as given; the rest is estimated.
+    fixed = make_mosaic(reward_bounds=(-3.0, 3.0), utility_bounds=None, horizon=None)
+    fixed.learn(200)
+    assert fixed.current_objective_scale().reward_bounds == (-3.0, 3.0)
+    assert fixed.current_objective_scale().utility_bounds[1] <= 1.0
+
+
+@pytest.mark.parametrize("reward_offset", [0.0, -1.0, 1.0])
+def test_reference_vectors_steer_for_any_reward_sign(reward_offset):
+    # The trade-off task (reward a + offset, u = 2 (a + 1), kappa 1, nothing about the scale given), shortened
+    # for the suite; benchmarks/bench_tradeoff.py runs it at full length (8,000 steps, 64 x 64).
+    actions = {}
+    for v in ((0.9, 0.1), (0.1, 0.9)):
+        model = MOSAIC(
+            "MlpPolicy",
+            OneStepTradeoffEnv(reward_offset=reward_offset, uncertainty_slope=2.0),
+            reference_vector=v,
+            kappa=1.0,
+            learning_starts=64,
+            batch_size=64,
+            policy_kwargs={"net_arch": [32, 32]},
+            seed=0,
+            device="cpu",
+        )
+        model.learn(2000)
+        actions[v] = model.predict(np.zeros((1, 1), dtype=np.float32), deterministic=True)[0].item()
+    assert actions[(0.9, 0.1)] - actions[(0.1, 0.9)] > 0.5
 
 
 def test_save_load_round_trip(tmp_path):
-    model = make_mosaic(reference_vector=(0.3, 0.7), reward_bounds=None, kappa=2.0)
+    model = make_mosaic(reference_vector=(0.3, 0.7), reward_bounds=None, utility_bounds=None, kappa=2.0)
     model.learn(300)
     observations = np.random.default_rng(0).uniform(-1, 1, (20, 1)).astype(np.float32)
     expected = model.predict(observations, deterministic=True)[0]
@@ -177,7 +210,7 @@ def test_save_load_round_trip(tmp_path):
     loaded = MOSAIC.load(tmp_path / "mosaic.zip", device="cpu")
     np.testing.assert_array_equal(loaded.predict(observations, deterministic=True)[0], expected)
     np.testing.assert_array_equal(loaded.reference_vector, [0.3, 0.7])
-    assert loaded.kappa == 2.0 and loaded._current_reward_bounds() == model._current_reward_bounds()
+    assert loaded.kappa == 2.0 and loaded.current_objective_scale() == model.current_objective_scale()
     for name in ("critic", "critic_u", "critic_u_target"):
         for a, b in zip(getattr(model, name).parameters(), getattr(loaded, name).parameters()):
             th.testing.assert_close(a, b)
@@ -204,6 +237,10 @@ def test_bad_arguments_and_missing_info_key():
         make_mosaic(similarity="angle")
     with pytest.raises(ValueError, match="reward_bounds"):
         make_mosaic(reward_bounds=(1.0, -1.0))
+    with pytest.raises(ValueError, match="utility_bounds"):
+        make_mosaic(utility_bounds=(0.9, 0.1))
+    with pytest.raises(ValueError, match="horizon"):
+        make_mosaic(horizon=0.5)
     with pytest.raises(ValueError, match="ascent_gram"):
         make_mosaic(ascent_gram="critics")
     model = MOSAIC("MlpPolicy", NoUncertaintyEnv(), learning_starts=10, device="cpu")
@@ -213,10 +250,14 @@ def test_bad_arguments_and_missing_info_key():
 
 @pytest.mark.slow
 def test_reference_vectors_trade_off_on_the_hopper_model(hopper_data, hopper_ensemble):
+    from conftest import as_offline_dataset
+
     from sb3_hip3.dynamics import ModelEnvVecEnv
     from sb3_hip3.dynamics.rollouts import model_rollout_objectives
+    from sb3_hip3.hip3.scale import dataset_objective_scale
 
-    reward_bounds = (float(hopper_data["rewards"].min()), float(hopper_data["rewards"].max()))
+    # As HiP3 trains its vectors: kappa="auto" and one objective scale read from the dataset.
+    kappa, scale = dataset_objective_scale(hopper_ensemble, as_offline_dataset(hopper_data), gamma=0.9, seed=0)
     objectives = {}
     for v in ((0.9, 0.1), (0.1, 0.9)):
         train_env = ModelEnvVecEnv(
@@ -226,8 +267,10 @@ def test_reference_vectors_trade_off_on_the_hopper_model(hopper_data, hopper_ens
             "MlpPolicy",
             train_env,
             reference_vector=v,
-            kappa=0.3,
-            reward_bounds=reward_bounds,
+            kappa=kappa,
+            reward_bounds=scale.reward_bounds,
+            utility_bounds=scale.utility_bounds,
+            horizon=scale.horizon,
             gamma=0.9,
             gradient_steps=2,
             learning_starts=500,
@@ -240,7 +283,7 @@ def test_reference_vectors_trade_off_on_the_hopper_model(hopper_data, hopper_ens
         eval_env = ModelEnvVecEnv(
             hopper_ensemble, hopper_data["observations"], env_id="Hopper-v4", horizon=5, n_envs=200, seed=1
         )
-        objectives[v] = model_rollout_objectives(model, eval_env, kappa=0.3)
+        objectives[v] = model_rollout_objectives(model, eval_env, kappa=kappa)
     optimist, pessimist = objectives[(0.9, 0.1)], objectives[(0.1, 0.9)]
     # Measured by model rollouts: the optimist collects more model reward, the pessimist stays where u is small.
     assert optimist[0] > pessimist[0] + 0.25

@@ -23,7 +23,7 @@ MOPO_CONFIGS: dict[tuple[str, str], tuple[int, float]] = {
     ("walker2d", "medium-expert"): (1, 2.0),
 }
 #: The ensemble uncertainty those lambdas were tuned for: MOPO's max_i ||sigma_i|| (``penalty_learned_var``), the
-#: ``ProbabilisticEnsemble(uncertainty="aleatoric")`` measure; HiP3's default "total" is larger off the data.
+#: ``ProbabilisticEnsemble(uncertainty="aleatoric")`` measure; HiP3's default "disagreement" is on another scale.
 MOPO_UNCERTAINTY = "aleatoric"
 
 

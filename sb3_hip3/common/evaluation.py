@@ -13,6 +13,9 @@ from sb3_hip3.common.scores import normalized_score
 
 #: The columns of an evaluation record (``evaluations.csv``).
 EVALUATION_COLUMNS = ("online_steps", "return", "return_std", "normalized_score")
+#: Learner steps after the offline-to-online switch at which a fine-tuned method is also evaluated (``switch.csv``):
+#: where a pre-trained policy's first online updates help or hurt.
+SWITCH_STEPS = (100, 250, 500, 1000, 2000)
 #: Offset between a run's seed and the seed of its evaluation episodes, so that they differ from the training env's.
 EVAL_SEED_OFFSET = 10_000
 
@@ -27,8 +30,9 @@ class EvaluationCallback(BaseCallback):
     Every ``eval_freq`` steps (and before the first and after the last) the mean return of ``n_eval_episodes``
     deterministic episodes of ``policy`` on ``eval_env``, with its D4RL normalized score.
 
-    Records ``{"online_steps", "return", "return_std", "normalized_score"}`` in ``records`` and logs ``eval/mean_reward``
-    and ``eval/normalized_score``. The evaluation episodes are measurement, not part of the learner's budget.
+    Records :data:`EVALUATION_COLUMNS` and ``learner_steps`` (this learner's own steps, 0 before its first update) in
+    ``records`` and logs ``eval/mean_reward`` and ``eval/normalized_score``. The evaluation episodes are measurement, not
+    part of the learner's budget.
 
     :param eval_env: the env to evaluate on (a ``Monitor``-wrapped env avoids SB3's warning).
     :param env_id: id or family the normalized score refers to.
@@ -40,6 +44,8 @@ class EvaluationCallback(BaseCallback):
     :param steps_per_call: learner timesteps per ``online_steps`` unit (a model VecEnv's n_envs, for MOSAIC).
     :param eval_seed: when given, the eval env is reseeded with it before every evaluation, so every evaluation (and
         every method evaluated with the same seed) plays the same start states; ``None`` keeps the env's own RNG.
+    :param switch_steps: learner steps at which to evaluate as well, off the ``eval_freq`` grid (e.g.
+        :data:`SWITCH_STEPS` for a method that starts from an offline policy).
     """
 
     def __init__(
@@ -52,6 +58,7 @@ class EvaluationCallback(BaseCallback):
         step_offset: int = 0,
         steps_per_call: int = 1,
         eval_seed: int | None = None,
+        switch_steps: tuple[int, ...] = (),
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -63,11 +70,16 @@ class EvaluationCallback(BaseCallback):
         self.step_offset = step_offset
         self.steps_per_call = steps_per_call
         self.eval_seed = eval_seed
+        self.switch_steps = frozenset(int(step) for step in switch_steps)
         self.records: list[dict[str, Any]] = []
 
     @property
+    def learner_steps(self) -> int:
+        return self.num_timesteps // self.steps_per_call
+
+    @property
     def online_steps(self) -> int:
-        return self.step_offset + self.num_timesteps // self.steps_per_call
+        return self.step_offset + self.learner_steps
 
     def evaluate(self) -> dict[str, Any]:
         start = time.perf_counter()
@@ -81,6 +93,7 @@ class EvaluationCallback(BaseCallback):
         mean_return = float(np.mean(returns))
         record = {
             "online_steps": self.online_steps,
+            "learner_steps": self.learner_steps,
             "return": mean_return,
             "return_std": float(np.std(returns)),
             "normalized_score": float(normalized_score(self.env_id, mean_return)),
@@ -97,7 +110,8 @@ class EvaluationCallback(BaseCallback):
     def _on_step(self) -> bool:
         # On the grid of online steps, not of this learner's steps: runs whose budget starts later (HiP3's top-K
         # rollouts) are evaluated at the same points as the others.
-        if self.online_steps % self.eval_freq == 0 and self.records[-1]["online_steps"] != self.online_steps:
+        due = self.online_steps % self.eval_freq == 0 or self.learner_steps in self.switch_steps
+        if due and self.records[-1]["online_steps"] != self.online_steps:
             self.evaluate()
         return True
 

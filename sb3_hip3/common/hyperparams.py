@@ -40,10 +40,10 @@ import yaml
 from stable_baselines3 import SAC
 from torch import nn
 
-#: Presets every shipped file defines. ``paper`` is Table 6 (a baseline's file: its own paper's values); ``mini`` runs in
-#: minutes and ``smoke`` in seconds on 2 CPU cores (see PROTOCOL.md), every file at the budgets of ``hip3.yml``'s preset.
-#: These names are reserved: no env block may use them.
-PRESETS = ("paper", "mini", "smoke")
+#: Presets every shipped file defines. ``paper`` is Table 6 (a baseline's file: its own paper's values); ``midi`` runs in
+#: hours, ``mini`` in minutes and ``smoke`` in seconds on 2 CPU cores (see PROTOCOL.md), every file at the budgets of
+#: ``hip3.yml``'s preset. These names are reserved: no env block may use them.
+PRESETS = ("paper", "midi", "mini", "smoke")
 
 #: Keys whose string values are parsed into dicts.
 KWARGS_KEYS = (
@@ -99,6 +99,7 @@ HIP3_KEYS = (
     "batch_size",
     "gamma",
     "tau",
+    "offline_tau",
     "gradient_steps",
     "ent_coef",
     "max_ent_coef",
@@ -131,6 +132,8 @@ MOSAIC_KEYS = (
     "kappa",
     "uncertainty_key",
     "reward_bounds",
+    "utility_bounds",
+    "horizon",
     "similarity",
     "max_ent_coef",
     "ascent_gram",
@@ -186,7 +189,7 @@ MBPO_KEYS = MBPO_MODEL_KEYS + tuple(key for key in _SAC_KEYS if key != "replay_b
 
 #: The offline MOPO stage of MOPO + MBPO: lambda and h (default: ``MOPO_CONFIGS`` for the dataset), the model VecEnv's
 #: n_envs, and the number of SAC gradient updates (one per model VecEnv step).
-MOPO_OFFLINE_KEYS = ("penalty_coef", "offline_rollout_length", "offline_rollout_batch_size", "offline_updates")
+MOPO_OFFLINE_KEYS = ("penalty_coef", "offline_rollout_length", "offline_rollout_batch_size", "offline_updates", "offline_tau")
 
 #: HiP3's keys that only place or constrain MOSAIC's reference vectors. The linear-scalarization pool trains SAC on one
 #: penalty per job instead, so it takes ``penalties`` (whose length is the number of jobs) in their place.
@@ -332,7 +335,7 @@ def load_hyperparams(
     :param algo: a key of :data:`ALLOWED_KEYS` (``"hip3"``, ``"mbpo"``, ...): reads ``<algo>.yml`` of
         :func:`default_hyperparams_dir`.
     :param env_id: a gymnasium id with a block in the file; a novel-task id falls back on its base env's block.
-    :param preset: ``"paper"`` (Table 6), ``"mini"`` or ``"smoke"``.
+    :param preset: ``"paper"`` (Table 6), ``"midi"``, ``"mini"`` or ``"smoke"``.
     :param conf_file: a YAML file of the same layout whose values override the shipped ones.
     :param overrides: last-word values (e.g. from the command line), checked like the files' keys.
     :param parse: turn string values of :data:`KWARGS_KEYS` into dicts (:func:`parse_kwargs`). With ``False`` they stay

@@ -287,27 +287,36 @@ class DynaCallback(BaseCallback):
         return actions
 
     def _on_training_start(self) -> None:
-        self._maybe_initial_rollout()
+        self.initial_rollout()
 
-    def _maybe_initial_rollout(self) -> None:
+    def initial_rollout(self) -> None:
+        """With ``initial_rollout_states``: fill D_M from the offline model once D_E holds that many states."""
         assert self.model_buffer is not None
         if self.initial_rollout_states is None or self.model_buffer.size() > 0:
             return
         if self.real_buffer.size() >= max(self.initial_rollout_states, self.min_real_transitions):
             self.rollout()
 
-    def _on_step(self) -> bool:
+    def real_step(self, step: int) -> None:
+        """
+        The model's share of real step ``step`` (1-based): every ``model_train_freq`` steps, retrain the ensemble on
+        D_E and refill D_M (HiP3 Alg. 1 lines 18-21); between them, the initial rollout as soon as it is due.
+        """
+        self.num_timesteps = step
         if self.real_buffer.size() < self.min_real_transitions:
-            return True
-        if self.num_timesteps % self.model_train_freq != 0:
-            self._maybe_initial_rollout()
-            return True
+            return
+        if step % self.model_train_freq != 0:
+            self.initial_rollout()
+            return
         if self.train_model:
             metrics = self.ensemble.fit(self.real_buffer.transitions(), **self.fit_kwargs)
             for key in ("holdout_mse", "epochs"):
                 self.logger.record(f"model/{key}", metrics[key])
         self.rollout()
         self.n_model_updates += 1
+
+    def _on_step(self) -> bool:
+        self.real_step(self.num_timesteps)
         return True
 
     def rollout(self) -> None:

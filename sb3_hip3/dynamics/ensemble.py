@@ -153,15 +153,15 @@ class ProbabilisticEnsemble:
     :param uncertainty: how ``u(s, a) = max_i ||sigma_i(s, a)||`` (A.4) reads ``sigma_i``, the spread of elite i:
 
         - ``"aleatoric"``: its own predicted std, literally A.4 / MOPO.
-        - ``"total"`` (default): its std around the elites' mean prediction, ``sigma_i^2 = var_i + (mu_i - mu)^2``.
-          On the data, where members agree, this equals ``"aleatoric"``; off the data it adds their disagreement.
-        - ``"disagreement"``: ``||mu_i - mu||`` alone.
+        - ``"total"``: its std around the elites' mean prediction, ``sigma_i^2 = var_i + (mu_i - mu)^2``.
+        - ``"disagreement"`` (default, P3's): ``||mu_i - mu||`` alone, the ensemble's epistemic spread.
 
-        Why the default is not the literal A.4: the soft-bounded log-variance of a swish MLP extrapolates linearly,
-        so off the data each member's own std often collapses toward its lower bound. Measured on Hopper (a 5-model
-        64x64 ensemble fitted to 4,000 ``hopper-random`` transitions, probed on late ``hopper-medium-replay``
-        states), ``"aleatoric"`` fell from 0.49 on the data to 0.22 off it while ``"total"`` rose from 0.50 to 2.33:
-        only the latter is a pessimism signal that grows where the model is guessing.
+        Why the default is not the literal A.4: measured on every ready dataset (``benchmarks/results/uncertainty.md``,
+        the mini ensemble fitted to early stopping), the model's own predicted noise dominates ``"aleatoric"`` and
+        ``"total"`` on the data (HalfCheetah random: median 3.46 of 3.54), so u_hat = exp(-u / kappa) is flat there
+        and saturates for any kappa that suits Hopper; and off the data (states one data std away) the disagreement
+        separates best (the probability that a data transition has the higher u_hat: 0.98 Hopper, 0.97 HalfCheetah,
+        against 0.96 / 0.91 for ``"total"`` and 0.87 / 0.87 for ``"aleatoric"``).
     :param seed: seed for weight initialisation, data splits, bootstrap and sampling.
     :param device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
     :param verbose: 0 silent, 1 prints a summary per fit.
@@ -183,7 +183,7 @@ class ProbabilisticEnsemble:
         improvement_threshold: float = 0.01,
         logvar_bound_coef: float = 0.01,
         predict_batch_size: int = 16384,
-        uncertainty: str = "total",
+        uncertainty: str = "disagreement",
         seed: int | None = None,
         device: th.device | str = "auto",
         verbose: int = 0,

@@ -1,10 +1,11 @@
 """
-HiP3's online stage (Algorithm 1, lines 17-27): a contextual bandit picks, at every real step, which of the top-K
-pool policies acts, and that policy alone is then updated with SAC on batches from D_E and D_M.
+HiP3's online stage (Algorithm 1, lines 17-27) as one explicit loop over real steps: :meth:`HierarchicalSAC.learn`.
 
-:class:`HierarchicalSAC` is SB3's SAC whose acting and learning policy is swapped to the chosen arm before each step;
-:class:`BanditCallback` makes the choice (line 22-23) and feeds the bandit the reward (line 25). The model side
-(lines 18-21) is :class:`sb3_hip3.dynamics.dyna.DynaCallback`, with the bandit's mixture of arms acting in the rollouts.
+At every real step t the model side runs when due (lines 18-21, :class:`~sb3_hip3.dynamics.dyna.DynaCallback`
+called directly, with the bandit's choice of policy per state acting in the rollouts), the contextual bandit picks
+the arm for the current state (lines 22-23), that arm acts (line 24), the bandit learns from its reward (line 25), the
+transition joins D_E (line 26) and the arm alone is updated by SAC on batches from D_E and D_M (line 27). SB3's own
+pieces do the acting and storing (``collect_rollouts``, one step) and the update (``SAC.train``).
 """
 
 from collections.abc import Sequence
@@ -14,13 +15,13 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq
 from stable_baselines3.common.utils import get_parameters_by_name
 
 from sb3_hip3.common.bandits import BaseBandit
 from sb3_hip3.common.temperature import cap_entropy_coefficient
+from sb3_hip3.dynamics.dyna import DynaCallback
 
 
 @dataclass
@@ -34,44 +35,106 @@ class Arm:
 
 class HierarchicalSAC(SAC):
     """
-    SAC over a set of arms: :meth:`select_arm` makes one arm's policy the one SB3 acts with and trains.
+    SAC over a set of arms, driven by a contextual bandit: :meth:`learn` is Algorithm 1's online loop.
 
     Each arm keeps its actor, its critic pair (the offline ``Q_r`` critic of a MOSAIC policy is the warm start of the
-    online critic) with their optimizers, and its own entropy temperature. All arms share the replay buffer, so every
-    real transition serves every arm. The optimizers start with empty Adam moments: the offline ones were measured
-    on another objective (MOSAIC's actor sees ``Q_r`` divided by the reward range), and carried over they would
-    scale the first online steps by that ratio.
+    online critic) with their optimizers, and its own entropy temperature; :meth:`select_arm` makes one arm the policy
+    SB3 acts with and trains. All arms share the replay buffer, so every real transition serves every arm. The
+    optimizers start with empty Adam moments: the offline ones were measured on another objective (MOSAIC's actor
+    sees ``Q_r`` divided by the reward range), and carried over they would scale the first online steps by that ratio.
 
     ``save`` (SB3's) writes the active arm only; :meth:`sb3_hip3.HiP3.save` keeps every arm.
 
     :param arm_models: the SB3 models whose policies become the arms (MOSAIC snapshots from the pool, or SACs).
     :param env: the online env (one env: the bandit decides per step).
+    :param bandit: any :class:`~sb3_hip3.common.bandits.BaseBandit` with one arm per policy.
+    :param dyna: the model side (D_M, the ensemble's retraining and rollouts); its ``action_fn`` decides who acts in
+        the rollouts. Called by :meth:`learn`, not passed as a callback.
     :param ent_coef_init: initial temperature of each arm; ``None`` takes a MOSAIC arm's learned alpha, rescaled from
         its reward-range units back to reward units.
     :param max_ent_coef: upper bound on every arm's temperature (Table 6: 1.0), the initial one included; ``None``:
         unbounded.
-    :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...).
+    :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
+        trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
 
     def __init__(
         self,
         arm_models: Sequence[Any],
         env: GymEnv,
+        bandit: BaseBandit,
+        dyna: DynaCallback,
         ent_coef_init: float | None = None,
         max_ent_coef: float | None = None,
         **kwargs: Any,
     ) -> None:
         if len(arm_models) == 0:
             raise ValueError("HierarchicalSAC needs at least one arm")
+        if bandit.n_arms != len(arm_models):
+            raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models)} policies")
         first = arm_models[0]
         kwargs.setdefault("policy_kwargs", first.policy_kwargs)
-        super().__init__(type(first.policy), env, **kwargs)
+        super().__init__(type(first.policy), env, train_freq=1, learning_starts=0, **kwargs)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
         self.max_ent_coef = max_ent_coef
+        self.bandit = bandit
+        self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
+        #: Gradient updates each arm has received (line 27 trains only the arm that acted).
+        self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
+        #: The bandit's probabilities over arms at every step (T, K) and the arm chosen (T,): Fig. 6/12's heat map.
+        self.probabilities: list[np.ndarray] = []
+        self.chosen_arms: list[int] = []
         self.active_arm = 0
         self.select_arm(0)
+
+    def learn(  # type: ignore[override]
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "HiP3",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> "HierarchicalSAC":
+        """
+        Algorithm 1, lines 17-27, for ``total_timesteps`` real steps.
+
+        :param callback: SB3 callbacks, called after every real step (evaluations, user callbacks).
+        """
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        assert self.replay_buffer is not None and self.env is not None and isinstance(self.train_freq, TrainFreq)
+        self.dyna.init_callback(self)
+        # Lines 20-21 at t = 0: the offline model (line 19 needs no D_E fit yet) fills D_M from the top-K steps.
+        self.dyna.initial_rollout()
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            t = self.num_timesteps + 1
+            self.dyna.real_step(t)  # lines 18-21
+            state = np.asarray(self._last_obs, dtype=np.float32)[0]
+            self.probabilities.append(self.bandit.probabilities(state))  # line 22
+            arm = self.bandit.select(state)  # line 23
+            self.chosen_arms.append(arm)
+            self.select_arm(arm)
+            # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
+            rollout = self.collect_rollouts(
+                self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
+                learning_starts=0, log_interval=log_interval,
+            )  # fmt: skip
+            if not rollout.continue_training:
+                break
+            reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
+            self.bandit.update(arm, state, reward)  # line 25
+            self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
+            self.arm_updates[arm] += self.gradient_steps
+            self.logger.record("bandit/arm", arm)
+            for k, updates in enumerate(self.arm_updates.tolist()):
+                self.logger.record(f"bandit/updates_arm{k}", updates)
+        callback.on_training_end()
+        return self
 
     def _make_arm(self, model: Any, ent_coef_init: float | None) -> Arm:
         policy = model.policy.to(self.device)
@@ -98,44 +161,3 @@ class HierarchicalSAC(SAC):
         self.ent_coef_optimizer = state.ent_coef_optimizer
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
-
-
-class BanditCallback(BaseCallback):
-    """
-    Algorithm 1, lines 22-25, around every real step of a :class:`HierarchicalSAC`.
-
-    Before the step (``on_rollout_start``; ``train_freq`` must be one step) the bandit picks the arm for the current
-    state s_t; after it (``on_step``) the bandit is updated with (arm, s_t, r_t). The SAC update that follows the
-    step therefore trains the arm that acted. The probabilities over arms at every step are kept in ``probabilities``
-    (for the heat map of Fig. 6/12) and ``arms`` records the choices.
-
-    :param bandit: any :class:`~sb3_hip3.common.bandits.BaseBandit` with one arm per policy.
-    """
-
-    def __init__(self, bandit: BaseBandit, verbose: int = 0) -> None:
-        super().__init__(verbose)
-        self.bandit = bandit
-        self.probabilities: list[np.ndarray] = []
-        self.arms: list[int] = []
-        self._context: np.ndarray | None = None
-
-    def _init_callback(self) -> None:
-        if not isinstance(self.model, HierarchicalSAC):
-            raise TypeError("BanditCallback drives a HierarchicalSAC")
-        train_freq = self.model.train_freq
-        if not isinstance(train_freq, TrainFreq) or train_freq.frequency != 1 or train_freq.unit != TrainFrequencyUnit.STEP:
-            raise ValueError("BanditCallback needs train_freq=1 step: the bandit chooses a policy at every real step")
-
-    def _on_rollout_start(self) -> None:
-        self._context = np.asarray(self.model._last_obs, dtype=np.float32)[0]
-        self.probabilities.append(self.bandit.probabilities(self._context))
-        arm = self.bandit.select(self._context)
-        self.arms.append(arm)
-        self.model.select_arm(arm)  # type: ignore[attr-defined]
-
-    def _on_step(self) -> bool:
-        assert self._context is not None
-        reward = float(np.asarray(self.locals["rewards"]).reshape(-1)[0])
-        self.bandit.update(self.model.active_arm, self._context, reward)  # type: ignore[attr-defined]
-        self.logger.record("bandit/arm", self.model.active_arm)  # type: ignore[attr-defined]
-        return True

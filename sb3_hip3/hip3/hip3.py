@@ -1,5 +1,6 @@
 """HiP3: Hierarchical Pareto Policy Pool (Algorithm 1), offline pool building and online bandit fine-tuning."""
 
+import dataclasses
 import io
 import json
 import multiprocessing
@@ -24,25 +25,27 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
 from sb3_hip3.common.bandits import BaseBandit, make_bandit
-from sb3_hip3.common.evaluation import EvaluationCallback, evaluation_seed
+from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
-from sb3_hip3.hip3.finetune import BanditCallback, HierarchicalSAC
+from sb3_hip3.hip3.finetune import HierarchicalSAC
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
+from sb3_hip3.hip3.scale import dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.objectives import ObjectiveScale
 
 #: Table 6(a) offline model-rollout length per env family.
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
 #: One real step as SB3's ``ReplayBuffer.add`` takes it: obs, next_obs, action, reward, done, infos.
 Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]
-FORMAT = "sb3_hip3.HiP3/1"
+FORMAT = "sb3_hip3.HiP3/2"
 
 
 class HiP3:
@@ -74,6 +77,13 @@ class HiP3:
         None. Reusing a folder resumes the run it holds.
     :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
         1 runs them in this process.
+    :param kappa: temperature of ``u_hat = exp(-u / kappa)``; ``"auto"`` (default) sets it after the model fit so that
+        the median u_hat on the dataset is 0.5 (:func:`~sb3_hip3.common.uncertainty.auto_kappa`), whatever the
+        env's units of u.
+    :param tau: the target networks' Polyak coefficient, online (and offline unless ``offline_tau`` is given).
+    :param offline_tau: MOSAIC's Polyak coefficient; a preset that scales the offline budget down scales it up by
+        the same factor, so that the critics get the paper's number of target-network time constants before the
+        switch (``None``: ``tau``).
     :param ent_coef: the online SAC temperature, always tuned: ``"auto"`` starts each policy at its offline MOSAIC
         alpha (in reward units), ``"auto_<x>"`` at x.
     :param max_ent_coef: Table 6's "Max SAC alpha": upper bound on the tuned temperature, offline (MOSAIC, in its
@@ -98,7 +108,7 @@ class HiP3:
         n_online_policies: int = 5,
         offline_rollout_length: int | None = None,
         offline_rollout_batch_size: int = 50,
-        kappa: float = 1.5,
+        kappa: float | str = "auto",
         constraint_threshold: float | None = None,
         n_model_eval_rollouts: int = 10,
         model_eval_horizon: int = 100,
@@ -121,6 +131,7 @@ class HiP3:
         batch_size: int = 256,
         gamma: float = 0.99,
         tau: float = 0.005,
+        offline_tau: float | None = None,
         gradient_steps: int = 15,
         ent_coef: str = "auto",
         max_ent_coef: float | None = 1.0,
@@ -139,6 +150,8 @@ class HiP3:
             raise ValueError(f"topk_method must be one of {TOPK_METHODS}, got {topk_method!r}")
         if not (ent_coef == "auto" or ent_coef.startswith("auto_")):
             raise ValueError(f"ent_coef must be 'auto' or 'auto_<initial value>' (alpha is tuned online), got {ent_coef!r}")
+        if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
+            raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
         if n_online_policies > n_offline_policies:
             raise ValueError(f"n_online_policies ({n_online_policies}) exceeds n_offline_policies ({n_offline_policies})")
         self.config = {key: value for key, value in locals().items() if key not in ("self", "__class__")}
@@ -163,6 +176,7 @@ class HiP3:
         self.online_rollout_length, self.online_rollout_batch_size = online_rollout_length, online_rollout_batch_size
         self.real_ratio = real_ratio
         self.learning_rate, self.batch_size, self.gamma, self.tau = learning_rate, batch_size, gamma, tau
+        self.offline_tau = tau if offline_tau is None else offline_tau
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self.run_dir = run_dir or tempfile.mkdtemp(prefix="hip3-")
@@ -181,11 +195,14 @@ class HiP3:
         self.action_space: spaces.Box = action_space
         self.ensemble: ProbabilisticEnsemble | None = None
         self.pool: ParetoPool | None = None
-        self.reward_bounds: tuple[float, float] | None = None
+        self.kappa_value: float | None = None
+        self.objective_scale: ObjectiveScale | None = None
         self.arm_models: list[Any] = []
         self.bandit: BaseBandit | None = None
         self.evaluations: list[dict[str, float]] = []
         self.bandit_probabilities = np.zeros((0, 0))
+        #: Gradient updates each online policy received in the last :meth:`finetune`.
+        self.arm_updates = np.zeros(0, dtype=np.int64)
         self.topk_steps = 0
         self._tie_breaker = np.random.default_rng(seed)
 
@@ -199,8 +216,11 @@ class HiP3:
         :raises ValueError: if the dataset's spaces do not match ``env_id``'s.
         """
         dataset = self._check_dataset(dataset)
-        self.reward_bounds = (float(dataset.rewards.min()), float(dataset.rewards.max()))
         self._fit_model(dataset)
+        assert self.ensemble is not None
+        self.kappa_value, self.objective_scale = dataset_objective_scale(
+            self.ensemble, dataset, self.gamma, self.kappa, self.seed
+        )
         vectors = reference_vectors(self.n_reference_vectors, self.tau_a, self.tau_b)
         jobs = self._offline_jobs(vectors, dataset)
         records = self._run_jobs(jobs, progress_bar)
@@ -224,22 +244,21 @@ class HiP3:
         """
         The pool's (J_r, J_u) in MOSAIC's normalized objective space, where the reference vectors live.
 
-        The model-rollout sums over ``model_eval_horizon`` steps become per-step means, and r_hat is mapped with the
-        dataset's reward range as MOSAIC maps it: ``(J_r / h - min(0, r_min)) / (max(0, r_max) - min(0, r_min))``,
-        ``J_u / h``.
+        The model-rollout sums over ``model_eval_horizon`` steps become per-step means, mapped by the objective scale
+        every MOSAIC learner of the pool used: ``(J_k / h - lo_k) / (hi_k - lo_k)``, so 0 and 1 are the dataset's 5%
+        and 95% quantiles of r_hat and u_hat per step.
 
         :return: (n, 2) array.
         """
-        assert self.pool is not None and self.reward_bounds is not None
-        low, high = min(0.0, self.reward_bounds[0]), max(0.0, self.reward_bounds[1])
+        assert self.pool is not None and self.objective_scale is not None
         per_step = self.pool.objectives / self.model_eval_horizon
-        return np.stack([(per_step[:, 0] - low) / max(high - low, 1e-8), per_step[:, 1]], axis=1)
+        return np.stack(self.objective_scale.normalize_per_step(per_step[:, 0], per_step[:, 1]), axis=1)
 
     def _log_pool_metrics(self) -> None:
         """
         The pool's hypervolume, EUM and cardinality under MORL-Baselines' keys, in ``<run_dir>/offline``: measured in
-        the normalized objective space (both objectives per step in [0, 1]) with the reference point (0, 0), so that
-        pools of different runs and datasets compare.
+        the normalized objective space (0 and 1 at the dataset's per-step quantiles) with the reference point
+        (0, 0), so that pools of different runs and datasets compare.
         """
         assert self.pool is not None
         logger = configure(
@@ -277,14 +296,17 @@ class HiP3:
         if not os.path.exists(start_states_path):
             with atomic_path(start_states_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.observations)
+        assert self.objective_scale is not None and self.kappa_value is not None
         mosaic_kwargs = {
-            "kappa": self.kappa,
+            "kappa": self.kappa_value,
             "constraint_threshold": self.constraint_threshold,
-            "reward_bounds": self.reward_bounds,
+            "reward_bounds": self.objective_scale.reward_bounds,
+            "utility_bounds": self.objective_scale.utility_bounds,
+            "horizon": self.objective_scale.horizon,
             "learning_rate": self.learning_rate,
             "batch_size": self.batch_size,
             "gamma": self.gamma,
-            "tau": self.tau,
+            "tau": self.offline_tau,
             "policy_kwargs": self.policy_kwargs,
             "max_ent_coef": self.max_ent_coef,
             **self.mosaic_kwargs,
@@ -427,13 +449,7 @@ class HiP3:
         obs_dim = int(np.prod(self.observation_space.shape))
         bandit_kwargs = {"seed": self.seed, **self.bandit_kwargs}
         self.bandit = make_bandit(self.bandit_name, len(self.arm_models), obs_dim, **bandit_kwargs)  # line 16
-        learner = self._make_learner(venv, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
-        # The selection's real steps were paid for from the budget: they are D_E's first transitions.
-        assert learner.replay_buffer is not None
-        for obs, next_obs, action, reward, done, infos in topk_transitions:
-            learner.replay_buffer.add(obs, next_obs, learner.policy.scale_action(action), reward, done, infos)
-        bandit_callback = BanditCallback(self.bandit)
-        dyna_callback = DynaCallback(  # lines 18-21
+        dyna = DynaCallback(  # lines 18-21, run by the learner's loop
             online_ensemble,
             self.env_id,
             model_train_freq=self.model_train_freq,
@@ -446,6 +462,11 @@ class HiP3:
             initial_rollout_states=INITIAL_ROLLOUT_STATES,
             seed=self.seed,
         )
+        learner = self._make_learner(venv, dyna, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
+        # The selection's real steps were paid for from the budget: they are D_E's first transitions.
+        assert learner.replay_buffer is not None
+        for obs, next_obs, action, reward, done, infos in topk_transitions:
+            learner.replay_buffer.add(obs, next_obs, learner.policy.scale_action(action), reward, done, infos)
         evaluation = EvaluationCallback(
             eval_env,
             self.env_id,
@@ -454,10 +475,12 @@ class HiP3:
             policy=self,
             step_offset=self.topk_steps,
             eval_seed=evaluation_seed(self.seed),
+            switch_steps=SWITCH_STEPS,
         )
-        callbacks = [bandit_callback, dyna_callback, evaluation] + ([callback] if callback is not None else [])
+        callbacks = [evaluation] + ([callback] if callback is not None else [])
         learner.learn(total_timesteps - self.topk_steps, callback=CallbackList(callbacks), progress_bar=progress_bar)
-        self.bandit_probabilities = np.array(bandit_callback.probabilities)
+        self.bandit_probabilities = np.array(learner.probabilities)
+        self.arm_updates = learner.arm_updates.copy()
         self.evaluations = evaluation.records
         return self
 
@@ -538,19 +561,20 @@ class HiP3:
             returns.append(total)
         return float(np.mean(returns)), transitions
 
-    def _make_learner(self, venv: DummyVecEnv, total_timesteps: int, log_dir: str) -> HierarchicalSAC:
+    def _make_learner(self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str) -> HierarchicalSAC:
+        assert self.bandit is not None
         learner = HierarchicalSAC(
             self.arm_models,
             venv,
+            self.bandit,
+            dyna,
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             max_ent_coef=self.max_ent_coef,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
-            learning_starts=0,
             batch_size=self.batch_size,
             tau=self.tau,
             gamma=self.gamma,
-            train_freq=1,
             gradient_steps=self.gradient_steps,
             replay_buffer_class=MixedReplayBuffer,
             replay_buffer_kwargs={"real_ratio": self.real_ratio},
@@ -614,9 +638,11 @@ class HiP3:
             state = {
                 "format": FORMAT,
                 "config": self.config,
-                "reward_bounds": self.reward_bounds,
+                "kappa_value": self.kappa_value,
+                "objective_scale": None if self.objective_scale is None else dataclasses.asdict(self.objective_scale),
                 "n_arms": len(self.arm_models),
                 "topk_steps": self.topk_steps,
+                "arm_updates": self.arm_updates.tolist(),
                 "bandit_class": None if self.bandit is None else self.bandit_name,
             }
             # JSON for people, pickle for load(): the config may hold classes (an activation in policy_kwargs).
@@ -659,8 +685,15 @@ class HiP3:
                     raise ValueError(f"unknown format {state.get('format')!r}")
                 config = {**pickle.loads(archive.read("config.pkl")), "device": device, "run_dir": run_dir}
                 hip3 = cls(**config)
-                hip3.reward_bounds = None if state["reward_bounds"] is None else tuple(state["reward_bounds"])
+                hip3.kappa_value = state["kappa_value"]
+                scale = state["objective_scale"]
+                hip3.objective_scale = (
+                    None
+                    if scale is None
+                    else ObjectiveScale(tuple(scale["reward_bounds"]), tuple(scale["utility_bounds"]), scale["horizon"])
+                )
                 hip3.topk_steps = state["topk_steps"]
+                hip3.arm_updates = np.asarray(state["arm_updates"], dtype=np.int64)
                 names = set(archive.namelist())
                 if "ensemble.pt" in names:
                     hip3.ensemble = ProbabilisticEnsemble.load(io.BytesIO(archive.read("ensemble.pt")), device=device)

@@ -17,9 +17,15 @@ from torch.nn import functional as F
 from sb3_hip3.common.mgda import min_norm_weights_from_gram
 from sb3_hip3.common.temperature import cap_entropy_coefficient
 from sb3_hip3.mosaic.buffers import MultiObjectiveReplayBuffer, MultiObjectiveReplayBufferSamples
+from sb3_hip3.mosaic.objectives import ObjectiveScale
 from sb3_hip3.mosaic.policies import MlpPolicy, MOSAICPolicy
 
 SelfMOSAIC = TypeVar("SelfMOSAIC", bound="MOSAIC")
+
+#: Transitions of the replay buffer sampled to estimate the objective scale.
+SCALE_SAMPLE_SIZE = 10_000
+#: The estimate is refreshed when the buffer has doubled, and at least every this many rows once it is large.
+SCALE_REFRESH_ROWS = 10_000
 
 #: Stage codes logged as ``train/stage``: its mean over a log interval is the fraction of ascent steps.
 CORRECTION, ASCENT = 0, 1
@@ -96,13 +102,15 @@ class MOSAIC(SAC):
     2. Both critic pairs (Alg. 2 lines 8-11): ``Q_r`` regresses on r_hat, ``Q_u`` on u_hat, each with its own target
        networks and optimizer. Their targets carry no entropy bonus: they estimate the two objectives of Eq. 2
        exactly, so the bounds used to normalize them below hold.
-    3. The objectives on the batch: ``J_k = mean_s min_i Q_k,i(s, a ~ pi(s))`` normalized to [0, 1]:
-       ``J_u_norm = (1 - gamma) J_u`` (u_hat is in (0, 1]) and
-       ``J_r_norm = (J_r - lo) / (hi - lo)`` with ``lo = min(0, r_min) / (1 - gamma)``, ``hi = max(0, r_max) / (1 - gamma)``:
-       the range of any discounted return of rewards in ``[r_min, r_max]`` that may stop (terminate) early.
-       ``(r_min, r_max)`` is ``reward_bounds`` or, when that is None, the range of rewards seen in the replay buffer.
-    4. The actor step, on ``G_r = mean Q_r / (max(0, r_max) - min(0, r_min))`` and ``G_u = mean Q_u`` (whose gradients
-       are those of ``J_r_norm`` and ``J_u_norm`` up to the common factor ``1 - gamma``) and SAC's entropy bonus
+    3. The objectives on the batch: ``J_k = mean_s min_i Q_k,i(s, a ~ pi(s))``, normalized by
+       :class:`~sb3_hip3.mosaic.objectives.ObjectiveScale`: ``J_k_norm = (J_k - lo_k H) / ((hi_k - lo_k) H)``, where
+       ``[lo_k, hi_k]`` is the per-step range of r_hat (k = r) or u_hat (k = u) and H the expected discounted
+       episode length. J_k_norm = 0 is a policy that earns ``lo_k`` per step for H steps, 1 one that earns ``hi_k``.
+       Any of ``reward_bounds``, ``utility_bounds`` and ``horizon`` not given is estimated from the replay buffer
+       (5% / 95% quantiles, and ``H = 1 / (1 - gamma (1 - p))`` with p its termination rate per step), refreshed as
+       the buffer grows; estimated bounds only widen, so a vector's target region does not move back.
+    4. The actor step, on ``G_r = mean Q_r / (hi_r - lo_r)`` and ``G_u = mean Q_u / (hi_u - lo_u)`` (whose
+       gradients are those of ``J_r_norm`` and ``J_u_norm`` up to the common factor H) and SAC's entropy bonus
        ``H = -alpha mean log pi``.
 
        - Correction stage (lines 12-16), while ``Psi < psi``: plain SAC on the objective that is behind
@@ -121,8 +129,8 @@ class MOSAIC(SAC):
     5. Polyak update of both target pairs.
 
     **About psi.** Table 6 gives ``psi = -0.999``. On the paper's cosine scale, and with both normalized objectives
-    in [0, 1], ``cos(J, v) >= 0 > -0.999`` always: the correction stage would never run and every reference vector
-    would train the same MGDA policy. That value makes sense on P3's similarity scale (``similarity="kl"``, 0 when
+    in the data's range [0, 1], ``cos(J, v) >= 0 > -0.999``: the correction stage would never run and every reference
+    vector would train the same MGDA policy. That value makes sense on P3's similarity scale (``similarity="kl"``, 0 when
     aligned, ``psi = -1e-3`` in P3) only as "almost aligned", where ``-0.999 < -log 2`` still never binds. The default
     here is ``cos(10 deg) = 0.985``: a +-10 degree cone around v, narrower than the ~17-22 degree spacing of Eq. 3's
     five reference vectors with (tau_a, tau_b) = (0.1, 0.9), so each v owns its own region of the front. Pass
@@ -135,7 +143,11 @@ class MOSAIC(SAC):
         the KL scale.
     :param kappa: temperature of ``u_hat = exp(-u / kappa)`` (P3 uses 1.5; u is in the model's output units).
     :param uncertainty_key: info key of the uncertainty u.
-    :param reward_bounds: ``(r_min, r_max)`` of r_hat per step; ``None`` tracks the range seen in the replay buffer.
+    :param reward_bounds: ``(lo, hi)`` of r_hat per step that become J_r_norm's 0 and 1; ``None``: estimated from
+        the replay buffer.
+    :param utility_bounds: ``(lo, hi)`` of u_hat per step that become J_u_norm's 0 and 1; ``None``: estimated.
+    :param horizon: H, the expected discounted episode length in steps; ``None``: estimated from the termination
+        rate in the replay buffer.
     :param similarity: ``"cosine"`` (paper) or ``"kl"`` (P3), see :func:`alignment`.
     :param max_ent_coef: upper bound on the tuned alpha (Table 6: 1.0; alpha is in normalized-reward units here);
         ``None``: unbounded, as SB3's SAC.
@@ -157,6 +169,8 @@ class MOSAIC(SAC):
         kappa: float = 1.5,
         uncertainty_key: str = "uncertainty",
         reward_bounds: tuple[float, float] | None = None,
+        utility_bounds: tuple[float, float] | None = None,
+        horizon: float | None = None,
         similarity: str = "cosine",
         max_ent_coef: float | None = None,
         ascent_gram: str = "parameters",
@@ -194,8 +208,11 @@ class MOSAIC(SAC):
             raise ValueError(f"kappa must be positive, got {kappa}")
         if ascent_gram not in ASCENT_GRAMS:
             raise ValueError(f"ascent_gram must be one of {ASCENT_GRAMS}, got {ascent_gram!r}")
-        if reward_bounds is not None and not reward_bounds[0] <= reward_bounds[1]:
-            raise ValueError(f"reward_bounds must be (r_min, r_max) with r_min <= r_max, got {reward_bounds!r}")
+        for name, bounds in (("reward_bounds", reward_bounds), ("utility_bounds", utility_bounds)):
+            if bounds is not None and not (len(bounds) == 2 and bounds[0] <= bounds[1]):
+                raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {bounds!r}")
+        if horizon is not None and not horizon >= 1.0:
+            raise ValueError(f"horizon must be a number of steps >= 1, got {horizon!r}")
         if replay_buffer_class is None:
             replay_buffer_class = MultiObjectiveReplayBuffer
         if issubclass(replay_buffer_class, MultiObjectiveReplayBuffer):
@@ -235,11 +252,13 @@ class MOSAIC(SAC):
         self.kappa = float(kappa)
         self.uncertainty_key = uncertainty_key
         self.reward_bounds = None if reward_bounds is None else (float(reward_bounds[0]), float(reward_bounds[1]))
+        self.utility_bounds = None if utility_bounds is None else (float(utility_bounds[0]), float(utility_bounds[1]))
+        self.horizon = None if horizon is None else float(horizon)
         self.similarity = similarity
         self.max_ent_coef = max_ent_coef
         self.ascent_gram = ascent_gram
-        self.tracked_reward_bounds = (0.0, 1.0)
-        self._has_tracked_bounds = False
+        self.objective_scale: ObjectiveScale | None = None
+        self._scale_refresh_rows = 0
         if _init_setup_model:
             self._setup_model()
 
@@ -259,34 +278,49 @@ class MOSAIC(SAC):
 
     # ------------------------------------------------------------------ the pieces of one gradient step
 
-    def _current_reward_bounds(self) -> tuple[float, float]:
-        if self.reward_bounds is not None:
-            return self.reward_bounds[0], self.reward_bounds[1]
-        # Kept on the model, not only in the buffer, so a loaded model normalizes as the saved one did.
+    def _buffer_scale(self) -> ObjectiveScale:
+        """The objective scale of a sample of the replay buffer's transitions."""
         buffer = self.replay_buffer
-        if buffer is not None and np.isfinite(buffer.reward_min) and buffer.reward_min < buffer.reward_max:
-            # Widen, never narrow: after a load the fresh buffer has seen fewer rewards than the saved model had.
-            low, high = self.tracked_reward_bounds if self._has_tracked_bounds else (np.inf, -np.inf)
-            self.tracked_reward_bounds = (min(low, buffer.reward_min), max(high, buffer.reward_max))
-            self._has_tracked_bounds = True
-        return self.tracked_reward_bounds[0], self.tracked_reward_bounds[1]
+        rows = buffer.buffer_size if buffer.full else buffer.pos
+        cells = rows * buffer.n_envs
+        picks = np.random.default_rng(self._n_updates).choice(cells, size=min(cells, SCALE_SAMPLE_SIZE), replace=False)
+        row, env = np.divmod(picks, buffer.n_envs)
+        terminals = buffer.dones[row, env] * (1.0 - buffer.timeouts[row, env])
+        utilities = np.exp(-buffer.uncertainties[row, env] / self.kappa)
+        return ObjectiveScale.from_transitions(buffer.rewards[row, env], utilities, terminals, self.gamma)
+
+    def current_objective_scale(self) -> ObjectiveScale:
+        """
+        The scale :meth:`normalize_objectives` uses now: the given bounds and horizon, the rest estimated from the
+        replay buffer (kept on the model, so a loaded model normalizes as the saved one did).
+        """
+        buffer = self.replay_buffer
+        rows = 0 if buffer is None else (buffer.buffer_size if buffer.full else buffer.pos)
+        fixed = self.reward_bounds is not None and self.utility_bounds is not None and self.horizon is not None
+        if not fixed and rows > 0 and (rows >= self._scale_refresh_rows or self.objective_scale is None):
+            estimate = self._buffer_scale()
+            self.objective_scale = estimate if self.objective_scale is None else self.objective_scale.widened(estimate)
+            self._scale_refresh_rows = min(2 * rows, rows + SCALE_REFRESH_ROWS)
+        estimated = self.objective_scale or ObjectiveScale((0.0, 1.0), (0.0, 1.0), 1.0 / (1.0 - self.gamma))
+        return ObjectiveScale(
+            self.reward_bounds or estimated.reward_bounds,
+            self.utility_bounds or estimated.utility_bounds,
+            self.horizon or estimated.horizon,
+        )
 
     def reward_scale(self) -> float:
-        """``max(0, r_max) - min(0, r_min)``: one step's reward range, the unit in which the actor sees ``Q_r``."""
-        low, high = self._current_reward_bounds()
-        return max(max(0.0, high) - min(0.0, low), 1e-8)
+        """``hi_r - lo_r``: one step's reward range, the unit in which the actor sees ``Q_r`` (and alpha is measured)."""
+        return self.current_objective_scale().reward_span
 
     def normalize_objectives(self, q_r: float | th.Tensor, q_u: float | th.Tensor) -> tuple[Any, Any]:
         """
-        Map discounted returns ``(J_r, J_u)`` (critic units) into the normalized objective space [0, 1]^2.
+        Map discounted returns ``(J_r, J_u)`` (critic units) into the normalized objective space (see step 3).
 
         :param q_r: estimate of J_r, the discounted return of r_hat.
         :param q_u: estimate of J_u, the discounted return of u_hat.
-        :return: ``(J_r_norm, J_u_norm)`` of the same types.
+        :return: ``(J_r_norm, J_u_norm)`` of the same types: 0 and 1 are the per-step bounds held for H steps.
         """
-        low, _ = self._current_reward_bounds()
-        horizon = 1.0 / (1.0 - self.gamma)
-        return (q_r - min(0.0, low) * horizon) / (self.reward_scale() * horizon), q_u / horizon
+        return self.current_objective_scale().normalize(q_r, q_u)
 
     def _entropy_coefficient_step(self, log_prob: th.Tensor) -> tuple[th.Tensor, float | None]:
         """SAC's temperature: the current alpha and, when it is learned, one step on its loss (Alg. 2 line 20)."""
@@ -325,8 +359,8 @@ class MOSAIC(SAC):
         self, observations: th.Tensor, actions_pi: th.Tensor, log_prob: th.Tensor, ent_coef: th.Tensor
     ) -> tuple[list[th.Tensor], th.Tensor, th.Tensor]:
         """
-        The actor's objectives on a batch: ``G_r = mean Q_r / reward_scale``, ``G_u = mean Q_u`` (the gradients of
-        J_r_norm and J_u_norm up to the common factor 1 - gamma), SAC's entropy bonus ``H = -alpha mean log pi``, and
+        The actor's objectives on a batch: ``G_k = mean Q_k / (hi_k - lo_k)`` (the gradients of J_r_norm and J_u_norm
+        up to the common factor H), SAC's entropy bonus ``H = -alpha mean log pi``, and
         the normalized objective vector.
 
         :param observations: batch of states (batch, obs_dim).
@@ -337,9 +371,10 @@ class MOSAIC(SAC):
         """
         q_r = th.min(th.cat(self.critic(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
         q_u = th.min(th.cat(self.critic_u(observations, actions_pi), dim=1), dim=1, keepdim=True)[0]
-        objectives = [(q_r / self.reward_scale()).mean(), q_u.mean()]
+        scale = self.current_objective_scale()
+        objectives = [(q_r / scale.reward_span).mean(), (q_u / scale.utility_span).mean()]
         entropy_bonus = -(ent_coef * log_prob).mean()
-        j_norm = th.stack(self.normalize_objectives(q_r.mean(), q_u.mean())).detach()
+        j_norm = th.stack(scale.normalize(q_r.mean(), q_u.mean())).detach()
         return objectives, entropy_bonus, j_norm
 
     def _alignment_and_gradient(self, j_norm: th.Tensor, reference: th.Tensor) -> tuple[float, np.ndarray]:
