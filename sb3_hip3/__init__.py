@@ -2,10 +2,12 @@
 
 import os
 
+from sb3_hip3.common.bandits import LinUCB
 from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.data import OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble, get_termination_fn
 from sb3_hip3.envs import novel_env_id, register_novel_envs
+from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 
 # Read version from file
@@ -15,8 +17,11 @@ with open(version_file) as file_handler:
 
 __all__ = [
     "MOSAIC",
+    "HiP3",
+    "LinUCB",
     "ModelEnvVecEnv",
     "OfflineDataset",
+    "ParetoPool",
     "ProbabilisticEnsemble",
     "get_termination_fn",
     "load_dataset",

@@ -197,12 +197,8 @@ class Layout:
         return os.path.join(self.root, "jobs", job.name)
 
 
-def is_done(job: Job, layout: Layout) -> bool:
-    """
-    A job is done when it left ``done.json`` with the settings hash it would run with now and, for the jobs that make
-    shared artifacts, the artifact is still there (results folders are committed without their large artifacts: a
-    later run rebuilds those it needs).
-    """
+def has_current_result(job: Job, layout: Layout) -> bool:
+    """Whether the job left ``done.json`` with the settings hash it would run with now: its records are reportable."""
     path = os.path.join(layout.job_dir(job), "done.json")
     if not os.path.exists(path):
         return False
@@ -211,7 +207,16 @@ def is_done(job: Job, layout: Layout) -> bool:
             recorded = json.load(file).get("settings_hash")
         except json.JSONDecodeError:
             return False
-    if recorded != settings_hash(job, layout.preset):
+    return recorded == settings_hash(job, layout.preset)
+
+
+def is_done(job: Job, layout: Layout) -> bool:
+    """
+    A job is done when it has a current result (:func:`has_current_result`) and, for the jobs that make shared
+    artifacts, the artifact is still there (results folders are committed without their large artifacts: a later run
+    rebuilds those it needs).
+    """
+    if not has_current_result(job, layout):
         return False
     if job.kind == "dataset":
         return os.path.exists(layout.dataset_path(job.env_id, job.dataset))
@@ -316,7 +321,9 @@ def _hip3(job: Job, layout: Layout, preset: str) -> HiP3:
     os.makedirs(os.path.join(run_dir, "model"), exist_ok=True)
     shared_model = os.path.join(run_dir, "model", "ensemble.pt")
     if not os.path.exists(shared_model):
-        shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), shared_model)
+        # Atomically: an interrupted copy must not leave a truncated model that every later run would load.
+        with atomic_path(shared_model) as tmp:
+            shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), tmp)
     common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": "cpu", "verbose": 0}
     if job.method == "ls_pool":
         # As many penalties as HiP3 has reference vectors in this preset: the same offline budget.
@@ -438,19 +445,13 @@ def run_online_job(job: Job, layout: Layout, preset: str) -> list[dict[str, Any]
 
 
 def _atomic_save(model: SAC, path: str) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".zip")
-    os.close(fd)
-    model.save(tmp_path)
-    os.replace(tmp_path, path)
+    with atomic_path(path, suffix=".zip") as tmp:
+        model.save(tmp)
 
 
 def _write_json(path: str, content: Any) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-    with os.fdopen(fd, "w") as file:
-        json.dump(content, file, indent=2)
-    os.replace(tmp_path, path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(content, indent=2))
 
 
 def finished_twin(job: Job, layout: Layout) -> Job | None:
@@ -639,9 +640,10 @@ def _finished_results(layout: Layout, kind: str) -> Iterator[dict[str, Any]]:
         with open(done) as file:
             result = json.load(file)
         job = result["job"]
-        # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report.
+        # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report; an
+        # offline job's records (its pool table) stay reportable when its artifact was not committed.
         overrides = tuple((key, value) for key, value in job["overrides"])
-        if job["kind"] == kind and is_done(Job(**{**job, "overrides": overrides}), layout):
+        if job["kind"] == kind and has_current_result(Job(**{**job, "overrides": overrides}), layout):
             yield result
 
 
@@ -883,11 +885,8 @@ def write_report(
     lines += ["", "## Budgets (every method the same)", "", f"| | `{preset}` | Table 6 (`paper`) |", "|---|---|---|"]
     lines += [f"| {label} | {preset_budget[key]:,} | {paper_budget[key]:,} |" for label, key in rows]
     lines.append("")
-    os.makedirs(layout.root, exist_ok=True)
-    fd, tmp_path = tempfile.mkstemp(dir=layout.root, suffix=".tmp")
-    with os.fdopen(fd, "w") as file:
-        file.write("\n".join(line for line in lines) + "\n")
-    os.replace(tmp_path, os.path.join(layout.root, "REPORT.md"))
+    with atomic_path(os.path.join(layout.root, "REPORT.md")) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
 
 
 def _plot_curves(layout: Layout, runs: pd.DataFrame) -> None:

@@ -56,21 +56,20 @@ def plot_pareto_front(
     reference_vectors: np.ndarray | Sequence[Sequence[float]] | None = None,
     labels: Sequence[str] | None = None,
     title: str | None = None,
+    groups: np.ndarray | Sequence[int] | None = None,
 ) -> Path:
     """
-    Scatter the pool's policies in objective space (paper Fig. 1a), the non-dominated ones highlighted and joined.
+    The pool's policies in objective space (paper Fig. 1a), written as a PNG: see :func:`pareto_front_figure`.
 
-    :param objectives: (n, 2) array of ``(J_r, J_u)`` per policy (raw or normalized: the axes take them as given).
-    :param path: PNG file to write; missing parent folders are created.
-    :param non_dominated: (n,) bool mask of the front; ``None`` computes it by
-        :func:`sb3_hip3.common.pareto.non_dominated_mask` (both objectives maximised).
-    :param reference_vectors: optional (m, 2) reference vectors, drawn as rays from the origin to the edge of the
-        plot. Only their direction is drawn, which is what the cosine constraint uses; in a raw objective space
-        (not normalized to [0, 1]) the rays show directions in that space.
-    :param labels: optional (n,) names written next to the points.
-    :param title: figure title.
     :return: the written path.
     """
+    return _save(pareto_front_figure(objectives, non_dominated, reference_vectors, labels, title, groups), path)
+
+
+def _pareto_inputs(
+    objectives: Any, non_dominated: Any, reference_vectors: Any, labels: Any, groups: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """:func:`pareto_front_figure`'s inputs checked and as arrays: points, front mask, vectors, group per point."""
     points = np.asarray(objectives, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
         raise ValueError(f"objectives must have shape (n >= 1, 2), got {points.shape}")
@@ -91,28 +90,91 @@ def plot_pareto_front(
             raise ValueError("reference_vectors must not contain the zero vector (it has no direction)")
     if labels is not None and len(labels) != len(points):
         raise ValueError(f"labels must have one entry per point ({len(points)}), got {len(labels)}")
+    group = np.zeros(len(points), dtype=int) if groups is None else np.asarray(groups)
+    n_groups = max(int(group.max()) + 1, 0 if vectors is None else len(vectors))
+    if group.shape != (len(points),) or group.min() < 0 or (vectors is not None and n_groups > len(vectors)):
+        raise ValueError(f"groups must hold one reference-vector index per point, got {group.tolist()}")
+    return points, front, vectors, group
 
+
+def pareto_front_figure(
+    objectives: np.ndarray | Sequence[Sequence[float]],
+    non_dominated: np.ndarray | Sequence[bool] | None = None,
+    reference_vectors: np.ndarray | Sequence[Sequence[float]] | None = None,
+    labels: Sequence[str] | None = None,
+    title: str | None = None,
+    groups: np.ndarray | Sequence[int] | None = None,
+) -> "Figure":
+    """
+    Scatter the pool's policies in objective space: each coloured by the reference vector it was trained toward,
+    filled when on the non-dominated front (joined by a black line), hollow when dominated. The legend names the
+    front, the dominated points (only when there are some) and each reference vector with its value, whose ray from
+    the origin is drawn in the same colour; labels stay in the legend, so they never overlap, whatever the pool size.
+
+    :param objectives: (n, 2) array of ``(J_r, J_u)`` per policy (raw or normalized: the axes take them as given).
+    :param non_dominated: (n,) bool mask of the front; ``None`` computes it by
+        :func:`sb3_hip3.common.pareto.non_dominated_mask` (both objectives maximised).
+    :param reference_vectors: optional (m, 2) reference vectors, drawn as rays from the origin to the edge of the
+        plot. Only their direction is drawn, which is what the cosine constraint uses; in a raw objective space
+        (not normalized to [0, 1]) the rays show directions in that space.
+    :param labels: optional (n,) names written next to the points (for small pools).
+    :param title: figure title.
+    :param groups: optional (n,) index of each policy's reference vector (a row of ``reference_vectors`` when given).
+    """
+    points, front, vectors, group = _pareto_inputs(objectives, non_dominated, reference_vectors, labels, groups)
+    n_groups = max(int(group.max()) + 1, 0 if vectors is None else len(vectors))
+    from matplotlib import colormaps
+    from matplotlib.lines import Line2D
+
+    palette = colormaps["tab10" if n_groups <= 10 else "viridis"]
+    colors = [palette(g if n_groups <= 10 else g / max(n_groups - 1, 1)) for g in range(n_groups)]
     figure = _new_figure((6.4, 4.8))
     axes = figure.add_subplot()
-    axes.scatter(points[~front, 0], points[~front, 1], s=22, color="0.6", label="dominated")
-    order = np.argsort(points[front, 0], kind="stable")
-    front_points = points[front][order]
-    axes.plot(front_points[:, 0], front_points[:, 1], "-o", color="tab:red", markersize=5, label="non-dominated")
+    for g in range(n_groups):
+        members = group == g
+        on_front, dominated = points[members & front], points[members & ~front]
+        axes.scatter(on_front[:, 0], on_front[:, 1], s=36, color=colors[g], edgecolors="black", linewidths=0.6, zorder=3)
+        axes.scatter(dominated[:, 0], dominated[:, 1], s=30, facecolors="none", edgecolors=colors[g], linewidths=1.2, zorder=2)
+    front_points = points[front][np.argsort(points[front, 0], kind="stable")]
+    axes.plot(front_points[:, 0], front_points[:, 1], "-", color="black", linewidth=1.0, zorder=1)
     if labels is not None:
         for (x, y), label in zip(points, labels):
             axes.annotate(str(label), (x, y), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    handles = [Line2D([], [], color="black", marker="o", markerfacecolor="0.5", label=f"non-dominated ({front.sum()})")]
+    if (~front).any():
+        handles.append(
+            Line2D(
+                [],
+                [],
+                linestyle="none",
+                marker="o",
+                markerfacecolor="none",
+                color="0.4",
+                label=f"dominated ({(~front).sum()})",
+            )
+        )
     if vectors is not None:
-        _draw_rays(axes, points, vectors)
+        _draw_rays(axes, points, vectors, colors)
+        handles += [
+            Line2D([], [], linestyle="--", color=colors[i], label=f"v{i + 1} = ({v[0]:.2f}, {v[1]:.2f})")
+            for i, v in enumerate(vectors)
+        ]
+    elif groups is not None:
+        handles += [
+            Line2D([], [], linestyle="none", marker="o", color=colors[g], label=f"vector {g + 1}") for g in range(n_groups)
+        ]
     axes.set_xlabel("J_r (model return)")
     axes.set_ylabel("J_u (model certainty)")
     axes.grid(True, alpha=0.3)
-    axes.legend(loc="best", fontsize=8)
+    # Outside the axes when there are many entries, so the legend never hides the points.
+    location = {"loc": "best"} if len(handles) <= 6 else {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0)}
+    axes.legend(handles=handles, fontsize=7, **location)
     if title:
         axes.set_title(title)
-    return _save(figure, path)
+    return figure
 
 
-def _draw_rays(axes: Any, points: np.ndarray, vectors: np.ndarray) -> None:
+def _draw_rays(axes: Any, points: np.ndarray, vectors: np.ndarray, colors: Sequence[Any]) -> None:
     """Rays from the origin along each vector, long enough to cross a box that holds the origin and every point."""
     low = np.minimum(points.min(axis=0), 0.0)
     high = np.maximum(points.max(axis=0), 0.0)
@@ -123,8 +185,7 @@ def _draw_rays(axes: Any, points: np.ndarray, vectors: np.ndarray) -> None:
         # Largest t with t * direction still inside [low, high] in both coordinates.
         limits = [(high[k] if direction[k] > 0 else low[k]) / direction[k] for k in range(2) if direction[k] != 0]
         t = min(limits)
-        axes.plot([0.0, t * direction[0]], [0.0, t * direction[1]], "--", color="tab:blue", linewidth=0.9, alpha=0.7)
-        axes.annotate(f"v{index + 1}", (t * direction[0], t * direction[1]), fontsize=7, color="tab:blue")
+        axes.plot([0.0, t * direction[0]], [0.0, t * direction[1]], "--", color=colors[index], linewidth=1.0, alpha=0.8)
     axes.set_xlim(low[0], high[0])
     axes.set_ylim(low[1], high[1])
 

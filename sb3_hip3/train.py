@@ -15,7 +15,6 @@ import argparse
 import functools
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -34,6 +33,8 @@ from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
+from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
@@ -82,7 +83,36 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for env_id in filter(None, (args.env, args.online_env)):
         if env_id not in gym.registry:
             parser.error(f"unknown env id {env_id!r}")
+    if args.online_env is not None:
+        # Before any offline work: policies trained on --env's data must be able to act in the online task.
+        problem = online_task_mismatch(args.env, args.online_env)
+        if problem is not None:
+            parser.error(problem)
     return args
+
+
+def _family_or_none(env_id: str) -> str | None:
+    try:
+        return env_family(env_id)
+    except ValueError:
+        return None
+
+
+def online_task_mismatch(env_id: str, online_env_id: str) -> str | None:
+    """Why a policy trained on ``env_id`` cannot be fine-tuned on ``online_env_id`` (other spaces or family), or None."""
+    env, online = gym.make(env_id), gym.make(online_env_id)
+    spaces_of = lambda e: (e.observation_space.shape, e.action_space.shape)  # noqa: E731
+    mismatch = None
+    if spaces_of(env) != spaces_of(online):
+        mismatch = (
+            f"--online-env {online_env_id} does not fit --env {env_id}: observation / action shapes "
+            f"{spaces_of(online)} against {spaces_of(env)}"
+        )
+    elif _family_or_none(env_id) != _family_or_none(online_env_id):
+        mismatch = f"--online-env {online_env_id} is not a task of {env_id}'s family ({_family_or_none(env_id)})"
+    env.close()
+    online.close()
+    return mismatch
 
 
 def run_folder(log_folder: str, algo: str, env_id: str) -> str:
@@ -114,10 +144,8 @@ def resolve_dataset(spec: str, env_id: str, preset: str, data_dir: str, seed: in
 
 
 def write_atomically(path: str, text: str) -> None:
-    fd, tmp_path = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
-    with os.fdopen(fd, "w") as file:
-        file.write(text)
-    os.replace(tmp_path, path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def write_evaluations(folder: str, env_id: str, records: list[dict[str, Any]]) -> pd.DataFrame:
@@ -210,21 +238,24 @@ def train_hip3(
     start = time.perf_counter()
     hip3.learn_offline(dataset, progress_bar=args.verbose > 0)
     assert hip3.pool is not None
-    # Only MOSAIC learns toward the reference vectors; a SAC pool's entries carry them unused.
-    vectors = np.unique([entry.reference_vector for entry in hip3.pool], axis=0)
-    # In MOSAIC's normalized objective space, where the reference vectors' rays mean something.
+    # In MOSAIC's normalized objective space, where the reference vectors' rays mean something; each policy in the
+    # colour of the Eq. 3 vector its job trained toward (only MOSAIC learns toward them: a SAC pool gets no rays).
+    vectors = reference_vectors(hip3.n_reference_vectors, hip3.tau_a, hip3.tau_b)
     plot_pareto_front(
         hip3.normalized_pool_objectives(),
         os.path.join(folder, "pareto_front.png"),
         reference_vectors=vectors if issubclass(algorithm.pool_algorithm, MOSAIC) else None,
         title=f"{name} pool on {args.env} (model rollouts, normalized)",
+        groups=[entry.info["reference_index"] for entry in hip3.pool],
     )
     online_env = args.online_env or args.env
     hip3.finetune(online_env, n_timesteps, progress_bar=args.verbose > 0)
     hip3.save(os.path.join(folder, f"{args.algo}.zip"))
     os.makedirs(os.path.join(folder, "policies"), exist_ok=True)
     for i, model in enumerate(hip3.arm_models):
-        model.save(os.path.join(folder, "policies", f"policy-{i}.zip"))
+        # Plain SB3 SAC zips: `SAC.load` reads them and acts as the fine-tuned policy does.
+        policy = model.to_sac() if isinstance(model, MOSAIC) else model
+        policy.save(os.path.join(folder, "policies", f"policy-{i}.zip"))
     frame = write_evaluations(folder, online_env, hip3.evaluations)
     plot_learning_curves({name: frame}, os.path.join(folder, "learning_curve.png"), title=f"{name} on {online_env}")
     steps = hip3.topk_steps + np.arange(len(hip3.bandit_probabilities))
@@ -349,7 +380,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     dataset = None
     if args.algo not in ONLINE_ALGOS:
-        dataset = resolve_dataset(args.dataset, args.env, args.preset, args.data_dir, args.seed, args.verbose)
+        try:
+            dataset = resolve_dataset(args.dataset, args.env, args.preset, args.data_dir, args.seed, args.verbose)
+        except (FileNotFoundError, ValueError) as error:
+            # A user error whose message names the file and the problem: one line, not a traceback.
+            print(f"error: {error}", file=sys.stderr)
+            return 2
     if args.algo == "mopo_mbpo":
         assert dataset is not None
         try:

@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from gymnasium import spaces
 from stable_baselines3 import SAC
@@ -218,3 +219,19 @@ def test_pretrained_model_fills_the_model_buffer_before_its_first_update():
     assert fine_tuned.initial_rollout_states == INITIAL_ROLLOUT_STATES
     # The offline weights were trained in the offline normalizer's input space: online refits keep it.
     assert fine_tuned.model_fit_kwargs["refit_normalizer"] is False
+
+
+def test_mbpo_load_keeps_the_fitted_normalizer_for_the_next_fit(tmp_path):
+    data = point_mass_dataset(500, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=2)
+    model = make_mbpo(ensemble=ensemble, model_fit_kwargs={"max_epochs": 1, "refit_normalizer": False})
+    model.save(tmp_path / "mbpo.zip")
+    loaded = MBPO.load(tmp_path / "mbpo.zip", env=DummyVecEnv([PointMassEnv]), device="cpu", termination_fn=never_terminates)
+    assert loaded.ensemble.normalizer_fitted
+    mean = loaded.ensemble.input_mean.clone()
+    # A refit on data of another range keeps the offline normalizer (refit_normalizer=False), as before the save.
+    shifted = {key: value + 3.0 if key in ("observations", "next_observations") else value for key, value in data.items()}
+    loaded.ensemble.fit(shifted, max_epochs=1, refit_normalizer=False)
+    torch.testing.assert_close(loaded.ensemble.input_mean, mean)

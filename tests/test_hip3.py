@@ -355,3 +355,33 @@ def test_online_loop_trains_only_the_arm_that_acted_and_evaluates_at_the_switch(
     assert {0, 100, 250} <= steps
     first = offline_hip3.evaluations[0]
     assert first["learner_steps"] == 0 and first["online_steps"] == offline_hip3.topk_steps
+
+
+def test_predict_names_the_shape_it_expects(offline_hip3):
+    if not offline_hip3.arm_models:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150)
+    with pytest.raises(ValueError, match=r"expects observations of shape \(11,\) or \(n, 11\) for Hopper-v4, got \(5,\)"):
+        offline_hip3.predict(np.zeros(5))
+    assert offline_hip3.predict(np.zeros((3, 11)))[0].shape == (3, 3)
+
+
+def test_a_run_dir_reused_with_another_dataset_is_refused(offline_hip3, hopper_dataset):
+    other = as_offline_dataset(hopper_random_transitions(2000, seed=1))
+    assert other.content_hash() != hopper_dataset.content_hash()
+    settings = {key: value for key, value in TINY_HIP3.items()}
+    with pytest.raises(ValueError, match="holds a model fitted with another dataset_sha256"):
+        HiP3("Hopper-v4", run_dir=offline_hip3.run_dir, **settings).learn_offline(other)
+    # The same dataset resumes: the pool comes back as it was.
+    again = HiP3("Hopper-v4", run_dir=offline_hip3.run_dir, **settings).learn_offline(hopper_dataset)
+    np.testing.assert_array_equal(again.pool.objectives, offline_hip3.pool.objectives)
+
+
+def test_the_same_seed_reproduces_a_run_bit_for_bit(tmp_path, hopper_dataset):
+    runs = []
+    for name in ("first", "second"):
+        hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path / name), **TINY_HIP3).learn_offline(hopper_dataset)
+        hip3.finetune("Hopper-v4", total_timesteps=200)
+        runs.append(hip3)
+    np.testing.assert_array_equal(runs[0].pool.objectives, runs[1].pool.objectives)
+    assert runs[0].evaluations == runs[1].evaluations
+    np.testing.assert_array_equal(runs[0].bandit_probabilities, runs[1].bandit_probabilities)

@@ -156,3 +156,30 @@ def test_missing_matplotlib_names_the_extra(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_matplotlib)
     with pytest.raises(ImportError, match=r"pip install sb3_hip3\[extra\]"):
         plots.plot_learning_curves({"a": ([0, 1], [0, 1])}, tmp_path / "x.png")
+
+
+def legend_texts(figure) -> list[str]:
+    return [text.get_text() for text in figure.axes[0].get_legend().get_texts()]
+
+
+def test_pareto_front_colours_policies_by_vector_and_names_only_what_is_drawn():
+    vectors = [[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]]
+    # Three non-dominated points, one per vector: no "dominated" entry in the legend.
+    front_only = plots.pareto_front_figure(
+        [[1.0, 0.1], [0.5, 0.5], [0.1, 1.0]], reference_vectors=vectors, groups=[0, 1, 2]
+    )
+    texts = legend_texts(front_only)
+    assert texts[0] == "non-dominated (3)" and not any(text.startswith("dominated") for text in texts)
+    assert texts[1:] == ["v1 = (0.90, 0.10)", "v2 = (0.50, 0.50)", "v3 = (0.10, 0.90)"]
+    # Vector labels live in the legend, not on the rays: no text on the axes at all.
+    assert len(front_only.axes[0].texts) == 0
+    # A large pool: 100 policies of 5 vectors, dominated ones counted, the legend moved outside the axes.
+    rng = np.random.default_rng(0)
+    many = plots.pareto_front_figure(
+        rng.uniform(0, 1, (100, 2)), reference_vectors=rng.uniform(0.1, 1, (5, 2)), groups=np.repeat(np.arange(5), 20)
+    )
+    texts = legend_texts(many)
+    assert any(text.startswith("dominated (") for text in texts) and len(texts) == 7
+    assert many.axes[0].get_legend().get_bbox_to_anchor().x0 > many.axes[0].bbox.x1 - 1
+    with pytest.raises(ValueError, match="groups"):
+        plots.pareto_front_figure([[0.0, 1.0]], reference_vectors=vectors, groups=[3])

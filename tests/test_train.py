@@ -1,5 +1,6 @@
 import os
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch as th
@@ -11,7 +12,6 @@ from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
-from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.train import main, resolve_dataset
 
 
@@ -72,9 +72,15 @@ def test_hip3_smoke_run_writes_every_artifact(tmp_path, capsys):
     assert len(ParetoPool.load(os.path.join(folder, "pool.zip"))) == 4
     policies = sorted(os.listdir(os.path.join(folder, "policies")))
     assert policies == ["policy-0.zip", "policy-1.zip"]
-    MOSAIC.load(os.path.join(folder, "policies", policies[0]))
     observations = load_dataset(os.path.join(data_dir, "hopper-random.npz")).observations[:8]
-    assert HiP3.load(os.path.join(folder, "hip3.zip")).predict(observations)[0].shape == (8, 3)
+    hip3 = HiP3.load(os.path.join(folder, "hip3.zip"))
+    assert hip3.predict(observations)[0].shape == (8, 3)
+    # The fine-tuned policies are plain SB3 SAC zips that act as the fine-tuned policies do.
+    for policy, arm in zip(policies, hip3.arm_models):
+        sac = SAC.load(os.path.join(folder, "policies", policy), device="cpu")
+        np.testing.assert_array_equal(
+            sac.predict(observations, deterministic=True)[0], arm.predict(observations, deterministic=True)[0]
+        )
     # SB3 logs of both stages.
     assert os.path.exists(os.path.join(folder, "online", "progress.csv"))
     assert os.path.exists(os.path.join(folder, "offline", "ref0", "logs", "progress.csv"))

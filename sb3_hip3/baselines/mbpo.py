@@ -165,6 +165,18 @@ class MBPO(SAC):
             model.log_ent_coef.data.copy_(offline_model.log_ent_coef.data)
         return model
 
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        # Whether the ensemble's input normalizer is fitted decides whether its next fit re-standardizes the inputs
+        # (its weights would then see another input space): kept next to the weights.
+        assert self.ensemble is not None
+        self.ensemble_normalizer_fitted = self.ensemble.normalizer_fitted
+        super().save(path, exclude=exclude, include=include)
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: Any = "auto") -> None:
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        if self.ensemble is not None and hasattr(self, "ensemble_normalizer_fitted"):
+            self.ensemble.normalizer_fitted = bool(self.ensemble_normalizer_fitted)
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
         ensemble_variables = ["ensemble.input_mean", "ensemble.input_std", "ensemble.elites"]

@@ -148,6 +148,8 @@ MOSAIC_KEYS = (
     "action_noise",
     "replay_buffer_class",
     "replay_buffer_kwargs",
+    "optimize_memory_usage",
+    "n_steps",
     "ent_coef",
     "target_update_interval",
     "target_entropy",

@@ -1,7 +1,9 @@
 """The in-memory offline dataset: D4RL's flat transition arrays plus metadata, validated on construction."""
 
+import hashlib
 import json
 import os
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -290,6 +292,15 @@ class OfflineDataset:
             action_space=self.action_space,
         )
 
+    def content_hash(self) -> str:
+        """SHA-256 of the transition arrays (not the metadata): equal exactly when the data is."""
+        digest = hashlib.sha256()
+        for key in DATASET_KEYS:
+            array = np.ascontiguousarray(getattr(self, key))
+            digest.update(f"{key}:{array.dtype}:{array.shape};".encode())
+            digest.update(array.tobytes())
+        return digest.hexdigest()
+
     def save(self, path: str | os.PathLike) -> Path:
         """
         Write the dataset as a compressed ``.npz`` atomically: one array per D4RL key and ``metadata``, a JSON string.
@@ -321,8 +332,8 @@ class OfflineDataset:
                 arrays = {key: archive[key] for key in archive.files}
         except FileNotFoundError:
             raise
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: not a readable .npz dataset ({error})") from error
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
+            raise ValueError(f"{path}: not a readable .npz dataset ({type(error).__name__}: {error})") from error
         metadata: dict[str, Any] = {}
         if "metadata" in arrays:
             try:

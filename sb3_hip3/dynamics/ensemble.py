@@ -160,8 +160,8 @@ class ProbabilisticEnsemble:
         the mini ensemble fitted to early stopping), the model's own predicted noise dominates ``"aleatoric"`` and
         ``"total"`` on the data (HalfCheetah random: median 3.46 of 3.54), so u_hat = exp(-u / kappa) is flat there
         and saturates for any kappa that suits Hopper; and off the data (states one data std away) the disagreement
-        separates best (the probability that a data transition has the higher u_hat: 0.98 Hopper, 0.97 HalfCheetah,
-        against 0.96 / 0.91 for ``"total"`` and 0.87 / 0.87 for ``"aleatoric"``).
+        separates best on all six datasets of the three families (the probability that a data transition has the
+        higher u_hat: 0.955-0.998, against 0.902-0.981 for ``"total"`` and 0.816-0.875 for ``"aleatoric"``).
     :param seed: seed for weight initialisation, data splits, bootstrap and sampling.
     :param device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
     :param verbose: 0 silent, 1 prints a summary per fit.

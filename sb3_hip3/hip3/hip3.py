@@ -48,6 +48,14 @@ Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, l
 FORMAT = "sb3_hip3.HiP3/2"
 
 
+def _is_auto_with_value(ent_coef: str) -> bool:
+    """Whether ``ent_coef`` is SB3's ``"auto_<x>"`` with a positive number x."""
+    try:
+        return ent_coef.startswith("auto_") and float(ent_coef[len("auto_") :]) > 0
+    except ValueError:
+        return False
+
+
 class HiP3:
     """
     Hierarchical Pareto Policy Pool (HiP3, Algorithm 1).
@@ -148,8 +156,11 @@ class HiP3:
             raise ValueError(f"Unknown env id {env_id!r}: register it with gymnasium (or `import sb3_hip3` for the novel ids)")
         if topk_method not in TOPK_METHODS:
             raise ValueError(f"topk_method must be one of {TOPK_METHODS}, got {topk_method!r}")
-        if not (ent_coef == "auto" or ent_coef.startswith("auto_")):
-            raise ValueError(f"ent_coef must be 'auto' or 'auto_<initial value>' (alpha is tuned online), got {ent_coef!r}")
+        if not (isinstance(ent_coef, str) and (ent_coef == "auto" or _is_auto_with_value(ent_coef))):
+            raise ValueError(
+                f"ent_coef must be 'auto' or 'auto_<positive initial value>' (alpha is tuned online), got {ent_coef!r}"
+            )
+        reference_vectors(n_reference_vectors, tau_a, tau_b)  # bad tau_a / tau_b fail here, not after the model fit
         if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
             raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
         if n_online_policies > n_offline_policies:
@@ -280,15 +291,46 @@ class HiP3:
         return dataset
 
     def _fit_model(self, dataset: OfflineDataset) -> None:
-        """Line 3: train the ensemble by maximum likelihood (loaded instead when the run folder already has it)."""
+        """
+        Line 3: train the ensemble by maximum likelihood, or load the run folder's.
+
+        The folder's model is reused only for the same dataset (content hash) and model settings, recorded in
+        ``model/fingerprint.json`` next to it; anything else is refused, so a reused folder never hands back a pool
+        built on other data. A model placed there without a fingerprint (the benchmark's shared ensemble, fitted
+        by its caller on this dataset) is adopted and fingerprinted.
+        """
         path = os.path.join(self.run_dir, "model", "ensemble.pt")
+        fingerprint_path = os.path.join(self.run_dir, "model", "fingerprint.json")
+        fingerprint = json.loads(
+            json.dumps(
+                {
+                    "dataset_sha256": dataset.content_hash(),
+                    "ensemble_kwargs": self.ensemble_kwargs,
+                    "model_fit_kwargs": self.model_fit_kwargs,
+                    "seed": self.seed,
+                },
+                default=repr,
+            )
+        )
+        if os.path.exists(fingerprint_path):
+            with open(fingerprint_path) as file:
+                recorded = json.load(file)
+            differing = sorted(key for key in fingerprint if recorded.get(key) != fingerprint[key])
+            if differing:
+                raise ValueError(
+                    f"{self.run_dir} holds a model fitted with another {', '.join(differing)}; use another run_dir "
+                    "(nothing there was changed)"
+                )
         if os.path.exists(path):
             self.ensemble = ProbabilisticEnsemble.load(path, device=self.device)
-            return
-        kwargs = {"seed": self.seed, "device": self.device, "verbose": self.verbose, **self.ensemble_kwargs}
-        self.ensemble = ProbabilisticEnsemble(self.observation_space, self.action_space, **kwargs)  # type: ignore[arg-type]
-        self.ensemble.fit(dataset, progress_bar=self.verbose > 0, **self.model_fit_kwargs)
-        self.ensemble.save(path)
+        else:
+            kwargs = {"seed": self.seed, "device": self.device, "verbose": self.verbose, **self.ensemble_kwargs}
+            self.ensemble = ProbabilisticEnsemble(self.observation_space, self.action_space, **kwargs)  # type: ignore[arg-type]
+            self.ensemble.fit(dataset, progress_bar=self.verbose > 0, **self.model_fit_kwargs)
+            self.ensemble.save(path)
+        if not os.path.exists(fingerprint_path):
+            with atomic_path(fingerprint_path) as tmp:
+                tmp.write_text(json.dumps(fingerprint, indent=2))
 
     def _offline_jobs(self, vectors: np.ndarray, dataset: OfflineDataset) -> list[ReferenceVectorJob]:
         """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
@@ -621,6 +663,11 @@ class HiP3:
         if self.bandit is None or not self.arm_models:
             raise RuntimeError("predict() needs the online policies: call finetune() (or HiP3.load) first")
         observation = np.asarray(observation)
+        if observation.shape[-len(self.observation_space.shape) :] != self.observation_space.shape:
+            raise ValueError(
+                f"predict() expects observations of shape {self.observation_space.shape} or (n, "
+                f"{', '.join(map(str, self.observation_space.shape))}) for {self.env_id}, got {observation.shape}"
+            )
         single = observation.ndim == len(self.observation_space.shape)
         actions = self._hierarchical_actions(observation, deterministic)
         return (actions[0] if single else actions), None

@@ -9,7 +9,6 @@ pool of 100 offline policies takes about 0.5 GB; the ``smoke`` preset's 32x32 po
 import io
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.pareto import cardinality, expected_utility, hypervolume_2d, non_dominated_mask, top_k
 from sb3_hip3.mosaic import MOSAIC
 
@@ -161,22 +161,12 @@ class ParetoPool:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the pool as one zip (manifest + one SB3 zip per policy), atomically."""
-        path = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        fd, tmp_path = tempfile.mkstemp(dir=directory, prefix=".pool-", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as file, zipfile.ZipFile(file, "w", compression=zipfile.ZIP_STORED) as archive:
-                manifest = {"format": FORMAT, "policies": [entry.manifest() for entry in self.entries]}
-                archive.writestr(MANIFEST, json.dumps(manifest, indent=2))
-                for entry in self.entries:
-                    # SB3 zips are already deflated: storing them again compressed gains nothing.
-                    archive.writestr(f"policies/{entry.name}.zip", entry.model_bytes)
-            os.replace(tmp_path, path)
-        except BaseException:
-            if os.path.exists(tmp_path):
-                os.unlink(tmp_path)
-            raise
+        with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
+            manifest = {"format": FORMAT, "policies": [entry.manifest() for entry in self.entries]}
+            archive.writestr(MANIFEST, json.dumps(manifest, indent=2))
+            for entry in self.entries:
+                # SB3 zips are already deflated: storing them again compressed gains nothing.
+                archive.writestr(f"policies/{entry.name}.zip", entry.model_bytes)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ParetoPool":

@@ -3,6 +3,7 @@
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -90,6 +91,14 @@ def ascent_weights(gram: np.ndarray, psi_gradient: np.ndarray) -> tuple[np.ndarr
     return beta, beta @ chain
 
 
+class _SpacesOnlyEnv(gym.Env):
+    """An env that only carries spaces: what SB3 needs to build a model that is saved, not trained."""
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+
 class MOSAIC(SAC):
     """
     Multi-Objective Soft Actor-CritIC (HiP3, Algorithm 2): SAC that maximises the pair
@@ -153,6 +162,9 @@ class MOSAIC(SAC):
         ``None``: unbounded, as SB3's SAC.
     :param ascent_gram: ``"parameters"`` (exact MGDA on the actor-parameter gradients, the paper's Eq. 5) or
         ``"actions"`` (MGDA-UB, cheaper; see step 4).
+    :param optimize_memory_usage: SAC's; only ``False`` (a clear error otherwise: the buffer needs every transition's
+        own uncertainty).
+    :param n_steps: SAC's n-step returns; only 1 (a clear error otherwise: Q_u's n-step target is not implemented).
     The remaining parameters are SAC's, with the same defaults.
     """
 
@@ -185,6 +197,8 @@ class MOSAIC(SAC):
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
         ent_coef: str | float = "auto",
         target_update_interval: int = 1,
         target_entropy: str | float = "auto",
@@ -206,6 +220,16 @@ class MOSAIC(SAC):
             raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
         if kappa <= 0:
             raise ValueError(f"kappa must be positive, got {kappa}")
+        if optimize_memory_usage:
+            raise ValueError(
+                "MOSAIC does not support optimize_memory_usage=True: its replay buffer keeps each transition's "
+                "uncertainty next to its own next observation, which the memory-saving layout does not store"
+            )
+        if n_steps != 1:
+            raise ValueError(
+                f"MOSAIC does not support n_steps={n_steps}: an n-step target of Q_u needs the discounted sum of "
+                "u_hat = exp(-u / kappa) over the n steps, which SB3's n-step buffer does not compute; use n_steps=1"
+            )
         if ascent_gram not in ASCENT_GRAMS:
             raise ValueError(f"ascent_gram must be one of {ASCENT_GRAMS}, got {ascent_gram!r}")
         for name, bounds in (("reward_bounds", reward_bounds), ("utility_bounds", utility_bounds)):
@@ -231,6 +255,8 @@ class MOSAIC(SAC):
             action_noise=action_noise,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=False,
+            n_steps=1,
             ent_coef=ent_coef,
             target_update_interval=target_update_interval,
             target_entropy=target_entropy,
@@ -529,6 +555,34 @@ class MOSAIC(SAC):
         q_r = th.min(th.cat(self.critic(obs_tensor, actions), dim=1), dim=1)[0].mean().item()
         q_u = th.min(th.cat(self.critic_u(obs_tensor, actions), dim=1), dim=1)[0].mean().item()
         return np.array(self.normalize_objectives(q_r, q_u))
+
+    def to_sac(self) -> SAC:
+        """
+        The policy as a plain SB3 :class:`~stable_baselines3.SAC`: the same actor, ``Q_r`` critic pair (and targets)
+        and temperature, without the ``Q_u`` pair. Its ``save`` writes a zip that ``SAC.load`` reads, and it acts
+        exactly as this model does (the temperature is converted from MOSAIC's reward-range units to reward units).
+        """
+        scale = self.reward_scale()
+        fixed_alpha = None if self.log_ent_coef is not None else float(self.ent_coef_tensor.item()) * scale
+        sac = SAC(
+            "MlpPolicy",
+            _SpacesOnlyEnv(self.observation_space, self.action_space),
+            ent_coef="auto" if fixed_alpha is None else fixed_alpha,
+            learning_rate=self.learning_rate,
+            batch_size=self.batch_size,
+            tau=self.tau,
+            gamma=self.gamma,
+            policy_kwargs=self.policy_kwargs,
+            device=self.device,
+        )
+        sac.actor.load_state_dict(self.actor.state_dict())
+        sac.critic.load_state_dict(self.critic.state_dict())
+        sac.critic_target.load_state_dict(self.critic_target.state_dict())
+        if self.log_ent_coef is not None and sac.log_ent_coef is not None:
+            with th.no_grad():
+                sac.log_ent_coef.copy_(self.log_ent_coef + np.log(scale))
+        sac.env = None
+        return sac
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "critic_u", "critic_u_target"]
