@@ -131,3 +131,33 @@ def test_a_mosaic_policy_exported_as_sac_loads_with_sb3_and_acts_the_same(tmp_pa
     # The temperature is in reward units, as SAC measures it.
     alpha = float(np.exp(loaded.log_ent_coef.item()))
     assert alpha == pytest.approx(float(np.exp(model.log_ent_coef.item())) * model.reward_scale(), rel=1e-5)
+
+
+def test_a_pool_policy_loads_onto_the_real_float64_env(tmp_path):
+    import gymnasium as gym
+    from gymnasium import spaces
+
+    real = gym.make("HopperNovel-v4")
+    assert real.observation_space.dtype == np.float64
+
+    class Float32Hopper(gym.Wrapper):
+        # What ModelEnvVecEnv offers: the task's observations as float32.
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = spaces.Box(env.observation_space.low, env.observation_space.high, dtype=np.float32)
+
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            return obs.astype(np.float32), {**info, "uncertainty": 0.0}
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            return obs.astype(np.float32), reward, terminated, truncated, {**info, "uncertainty": 0.0}
+
+    model = MOSAIC("MlpPolicy", Float32Hopper(gym.make("Hopper-v4")), learning_starts=16, batch_size=16, device="cpu")
+    assert model.observation_space.dtype == np.float32
+    model.save(tmp_path / "policy.zip")
+    loaded = MOSAIC.load(tmp_path / "policy.zip", env=real, device="cpu")
+    obs = loaded.get_env().reset()
+    assert obs.dtype == np.float32
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])

@@ -165,9 +165,7 @@ def legend_texts(figure) -> list[str]:
 def test_pareto_front_colours_policies_by_vector_and_names_only_what_is_drawn():
     vectors = [[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]]
     # Three non-dominated points, one per vector: no "dominated" entry in the legend.
-    front_only = plots.pareto_front_figure(
-        [[1.0, 0.1], [0.5, 0.5], [0.1, 1.0]], reference_vectors=vectors, groups=[0, 1, 2]
-    )
+    front_only = plots.pareto_front_figure([[1.0, 0.1], [0.5, 0.5], [0.1, 1.0]], reference_vectors=vectors, groups=[0, 1, 2])
     texts = legend_texts(front_only)
     assert texts[0] == "non-dominated (3)" and not any(text.startswith("dominated") for text in texts)
     assert texts[1:] == ["v1 = (0.90, 0.10)", "v2 = (0.50, 0.50)", "v3 = (0.10, 0.90)"]

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from stable_baselines3.sac import SAC
@@ -17,6 +18,7 @@ from torch.nn import functional as F
 
 from sb3_hip3.common.mgda import min_norm_weights_from_gram
 from sb3_hip3.common.temperature import cap_entropy_coefficient
+from sb3_hip3.common.wrappers import VecCastObservation, same_box_but_dtype
 from sb3_hip3.mosaic.buffers import MultiObjectiveReplayBuffer, MultiObjectiveReplayBufferSamples
 from sb3_hip3.mosaic.objectives import ObjectiveScale
 from sb3_hip3.mosaic.policies import MlpPolicy, MOSAICPolicy
@@ -583,6 +585,37 @@ class MOSAIC(SAC):
                 sac.log_ent_coef.copy_(self.log_ent_coef + np.log(scale))
         sac.env = None
         return sac
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls,
+        path: Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> "MOSAIC":
+        """
+        SB3's ``load``; an ``env`` whose observations differ from the saved space only in dtype (a real MuJoCo env's
+        float64 for a policy trained in the float32 model env) is given the saved dtype, so a pool policy deploys on
+        the real task as it is.
+        """
+        if env is not None:
+            data, _, _ = load_from_zip_file(path, device=device, custom_objects=custom_objects, load_data=True)
+            if hasattr(path, "seek"):
+                path.seek(0)
+            if data is None or "observation_space" not in data:
+                raise ValueError(f"{path} is not an SB3 model zip with an observation space")
+            saved = data["observation_space"]
+            env = cls._wrap_env(env, data.get("verbose", 0))
+            if env.observation_space != saved and same_box_but_dtype(env.observation_space, saved):
+                env = VecCastObservation(env, saved)
+        return super().load(
+            path, env=env, device=device, custom_objects=custom_objects, print_system_info=print_system_info,
+            force_reset=force_reset, **kwargs,
+        )  # fmt: skip
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "critic_u", "critic_u_target"]
