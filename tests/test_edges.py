@@ -144,7 +144,8 @@ def test_a_pool_policy_loads_onto_the_real_float64_env(tmp_path):
         # What ModelEnvVecEnv offers: the task's observations as float32.
         def __init__(self, env):
             super().__init__(env)
-            self.observation_space = spaces.Box(env.observation_space.low, env.observation_space.high, dtype=np.float32)
+            low, high = (bound.astype(np.float32) for bound in (env.observation_space.low, env.observation_space.high))
+            self.observation_space = spaces.Box(low, high, dtype=np.float32)
 
         def reset(self, **kwargs):
             obs, info = self.env.reset(**kwargs)
@@ -161,3 +162,16 @@ def test_a_pool_policy_loads_onto_the_real_float64_env(tmp_path):
     obs = loaded.get_env().reset()
     assert obs.dtype == np.float32
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_building_or_loading_a_hip3_without_a_run_folder_leaves_no_folder(tmp_path, monkeypatch):
+    import tempfile
+
+    from sb3_hip3 import HiP3
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    hip3 = HiP3("Hopper-v4", n_jobs=1, seed=0, device="cpu")
+    hip3.save(tmp_path / "empty.zip")
+    HiP3.load(tmp_path / "empty.zip", device="cpu")
+    assert sorted(os.listdir(tmp_path)) == ["empty.zip"]
+    assert hip3.run_dir.startswith(str(tmp_path)) and os.path.isdir(hip3.run_dir)

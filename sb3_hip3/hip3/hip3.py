@@ -81,8 +81,9 @@ class HiP3:
     x 10K) = 1M). Online, one step is one real env step followed by ``gradient_steps`` SAC updates.
 
     :param env_id: gymnasium id of the task the data comes from (termination function, scores, spaces).
-    :param run_dir: folder for the offline artifacts (model, jobs, snapshots, pool) and logs; a temporary folder if
-        None. Reusing a folder resumes the run it holds.
+    :param run_dir: folder for the offline artifacts (model, jobs, snapshots, pool) and logs; if None, a temporary
+        folder made at the first write (a HiP3 only built or loaded leaves none). Reusing a folder resumes the run it
+        holds.
     :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
         1 runs them in this process.
     :param kappa: temperature of ``u_hat = exp(-u / kappa)``; ``"auto"`` (default) sets it after the model fit so that
@@ -190,7 +191,7 @@ class HiP3:
         self.offline_tau = tau if offline_tau is None else offline_tau
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
-        self.run_dir = run_dir or tempfile.mkdtemp(prefix="hip3-")
+        self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
         self.log_formats = tuple(log_formats)
         self.seed = seed
@@ -216,6 +217,13 @@ class HiP3:
         self.arm_updates = np.zeros(0, dtype=np.int64)
         self.topk_steps = 0
         self._tie_breaker = np.random.default_rng(seed)
+
+    @property
+    def run_dir(self) -> str:
+        """The run folder; without one given, a temporary folder made when something is first written there."""
+        if self._run_dir is None:
+            self._run_dir = tempfile.mkdtemp(prefix="hip3-")
+        return self._run_dir
 
     # ================================================================== offline: Algorithm 1, lines 3-13
 
