@@ -14,8 +14,9 @@ paper: &paper
   gamma: 0.99
   tau: 0.005
   # MOSAIC's target networks (Table 6(a)). A preset that cuts the offline updates per reference vector by a factor f
-  # multiplies it by f (at most 1), so the critics get Table 6's ~10 target time constants 1 / (tau (1 - gamma))
-  # before the switch; MOPO's offline stage, on the same budget, uses it too.
+  # multiplies it by f, toward Table 6's ~10 target time constants 1 / (tau (1 - gamma)) before the switch, but never
+  # above 0.02: on the mini Hopper model 0.05 already overestimates beyond any reachable return and 0.1 / 0.25 diverge
+  # (benchmarks/results/offline_tau.md). MOPO's offline stage, on the same budget, uses it too.
   offline_tau: 0.005
   ent_coef: 'auto'
   max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
@@ -81,7 +82,7 @@ Walker2d-v4:
   gradient_steps: 20
 
 # Hours on 2 CPU cores: the largest budget these machines afford for the Hopper cells. Offline: 5 x (36 + 2 x 2) x 1000
-# = 200,000 MOSAIC updates (40,000 per vector, 1/5 of Table 6's: offline_tau x 5) and 20 policies; online: 30,000 real
+# = 200,000 MOSAIC updates (40,000 per vector, 1/5 of Table 6's: offline_tau x 5, capped) and 20 policies; online: 30,000 real
 # steps with 5 updates each.
 midi:
   policy_kwargs: "dict(net_arch=[128, 128])"
@@ -90,7 +91,7 @@ midi:
   n_local_blocks: 2
   block_steps: 1000
   n_offline_policies: 20
-  offline_tau: 0.025
+  offline_tau: 0.02               # 0.005 x 5 = 0.025, capped at 0.02 (see the paper block)
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_timesteps: 30000
   n_online_policies: 3
@@ -101,7 +102,7 @@ midi:
   gradient_steps: 5
 
 # Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
-# updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50) and 10 policies; online: 10,000 real steps with 5
+# updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50, capped) and 10 policies; online: 10,000 real steps with 5
 # updates each. The online tau stays SAC's: 50,000 online updates are SAC's usual regime for it.
 mini:
   policy_kwargs: "dict(net_arch=[128, 128])"
@@ -111,7 +112,7 @@ mini:
   n_local_blocks: 1
   block_steps: 200
   n_offline_policies: 10
-  offline_tau: 0.25
+  offline_tau: 0.02               # 0.005 x 50 = 0.25 diverges: capped at 0.02 (see the paper block)
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_model_eval_rollouts: 20
   n_timesteps: 10000
@@ -135,7 +136,7 @@ smoke:
   n_local_blocks: 1
   block_steps: 25
   n_offline_policies: 4
-  offline_tau: 1.0                # 100 updates per vector: the factor 2,000 capped at 1 (no target lag)
+  offline_tau: 0.02               # capped (see the paper block)
   offline_rollout_batch_size: 10
   constraint_threshold: 0.985
   n_model_eval_rollouts: 4

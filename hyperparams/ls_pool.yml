@@ -15,7 +15,7 @@ paper: &paper
   batch_size: 256
   gamma: 0.99
   tau: 0.005
-  offline_tau: 0.005              # hip3.yml's: scaled up by each preset as the offline budget is scaled down
+  offline_tau: 0.005              # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
   ent_coef: 'auto'
   max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
@@ -74,7 +74,7 @@ midi:
   n_local_blocks: 2
   block_steps: 1000
   n_offline_policies: 20
-  offline_tau: 0.025
+  offline_tau: 0.02
   n_timesteps: 30000
   n_online_policies: 3
   topk_horizon: 100
@@ -104,7 +104,7 @@ mini:
   gradient_steps: 5
   eval_freq: 1000
   n_eval_episodes: 10
-  offline_tau: 0.25
+  offline_tau: 0.02
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.
@@ -117,7 +117,7 @@ smoke:
   n_global_blocks: 2
   n_local_blocks: 1
   block_steps: 25
-  offline_tau: 1.0
+  offline_tau: 0.02
   n_offline_policies: 4
   offline_rollout_batch_size: 10
   n_model_eval_rollouts: 4

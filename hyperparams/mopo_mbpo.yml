@@ -29,7 +29,7 @@ paper: &paper
   # ---- offline: MOPO
   offline_rollout_batch_size: 50
   offline_updates: 1000000         # 5 x (180 + 2 x 10) x 1000
-  offline_tau: 0.005               # hip3.yml's: scaled up by each preset as the offline budget is scaled down
+  offline_tau: 0.005               # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
 
   # ---- online: MBPO, as mbpo.yml
   learning_starts: 0
@@ -61,7 +61,7 @@ midi:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
   offline_updates: 200000
-  offline_tau: 0.025
+  offline_tau: 0.02
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 10000
@@ -74,7 +74,7 @@ mini:
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
   model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   offline_updates: 20000
-  offline_tau: 0.25
+  offline_tau: 0.02
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
@@ -90,7 +90,7 @@ smoke:
   batch_size: 32
   offline_rollout_batch_size: 10
   offline_updates: 200
-  offline_tau: 1.0
+  offline_tau: 0.02
   gradient_steps: 1
   model_train_freq: 100
   rollout_batch_size: 100

@@ -19,7 +19,7 @@ paper: &paper
   learning_rate: !!float 3e-4
   batch_size: 256
   gamma: 0.99
-  tau: 0.005                      # mini / smoke scale it with their budgets, as hip3.yml's offline_tau
+  tau: 0.005                      # midi / mini / smoke scale it with their budgets, capped at 0.02, as hip3.yml's offline_tau
   gradient_steps: 1               # "updates per step 1"
   ent_coef: 'auto'
   rollout_batch_size: 50
@@ -51,21 +51,21 @@ midi:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
   n_timesteps: 2000000            # (36 + 2 x 2) x 1000 = 40,000 steps of 50 rollouts, hip3.yml's midi share
-  tau: 0.025
+  tau: 0.02
   constraint_threshold: 0.985
 
 mini:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
   n_timesteps: 200000             # (18 + 2 x 1) x 200 = 4,000 steps of 50 rollouts, hip3.yml's mini share
-  tau: 0.25
+  tau: 0.02
   constraint_threshold: 0.985
 
 smoke:
   policy_kwargs: "dict(net_arch=[32, 32])"
   ensemble_kwargs: "dict(n_models=3, n_elites=2, hidden_sizes=(32, 32))"
   n_timesteps: 1000               # 100 steps of 10 rollouts
-  tau: 1.0
+  tau: 0.02
   rollout_batch_size: 10
   batch_size: 32
   constraint_threshold: 0.985

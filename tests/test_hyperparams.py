@@ -17,6 +17,8 @@ from sb3_hip3.hip3 import HiP3
 from sb3_hip3.mosaic import MOSAIC
 
 REPO_HYPERPARAMS = Path(__file__).resolve().parents[1] / "hyperparams"
+#: The largest offline tau MOSAIC's critics stood on the mini Hopper model (benchmarks/results/offline_tau.md).
+OFFLINE_TAU_CAP = 0.02
 BASE_ENVS = ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4")
 NOVEL_ENVS = ("HopperNovel-v4", "HalfCheetahNovel-v4", "Walker2dNovel-v4")
 SHIPPED = ("hip3", "mosaic", "sac", "mbpo", "mopo_mbpo", "ls_pool")
@@ -354,12 +356,13 @@ def test_allowed_keys_follow_the_constructors():
 @pytest.mark.parametrize("env_id", BASE_ENVS)
 def test_scaled_presets_scale_the_offline_target_update_with_the_budget(env_id, preset):
     # Table 6 gives each reference vector (Tg + 2 Tl) Te updates at tau = 0.005; a preset with f times fewer updates per
-    # vector must move its target networks f times faster (at most tau = 1), and MOPO on HiP3's budget the same.
+    # vector must move its target networks f times faster, up to the measured stability cap of 0.02, and MOPO on
+    # HiP3's budget the same.
     def per_vector(params):
         return (params["n_global_blocks"] + 2 * params["n_local_blocks"]) * params["block_steps"]
 
     paper, scaled = load_hyperparams("hip3", env_id), load_hyperparams("hip3", env_id, preset)
-    expected = min(1.0, paper["offline_tau"] * per_vector(paper) / per_vector(scaled))
+    expected = min(OFFLINE_TAU_CAP, paper["offline_tau"] * per_vector(paper) / per_vector(scaled))
     assert scaled["offline_tau"] == pytest.approx(expected)
     ls_pool = load_hyperparams("ls_pool", env_id, preset)
     assert ls_pool["offline_tau"] == pytest.approx(expected) and per_vector(ls_pool) == per_vector(scaled)
@@ -368,7 +371,7 @@ def test_scaled_presets_scale_the_offline_target_update_with_the_budget(env_id, 
     n = scaled["n_reference_vectors"]
     assert mopo["offline_updates"] == n * per_vector(scaled)
     mopo_factor = mopo_paper["offline_updates"] / mopo["offline_updates"]
-    assert mopo["offline_tau"] == pytest.approx(min(1.0, mopo_paper["offline_tau"] * mopo_factor))
+    assert mopo["offline_tau"] == pytest.approx(min(OFFLINE_TAU_CAP, mopo_paper["offline_tau"] * mopo_factor))
     mosaic = load_hyperparams("mosaic", env_id, preset)
     assert mosaic["tau"] == pytest.approx(expected)
     # No preset caps the model fit: every ensemble trains until early stopping.
