@@ -138,6 +138,12 @@ def test_zoo_trains_mosaic_in_the_model(tmp_path, model_files):
         "seed": 0,
     }
     assert "rollout_length" not in config and "ensemble_kwargs" not in config
+    # rl-zoo3's enjoy, through zoo_configs/enjoy.py, loads the mosaic run and plays it in the model env.
+    enjoy = [sys.executable, str(ZOO_TRAIN.parent / "enjoy.py"), "--algo", "mosaic", "--env", MODEL_ENV_ID]
+    enjoy += ["-f", str(tmp_path / "logs"), "--exp-id", "1", "-n", "20", "--no-render", "--device", "cpu"]
+    result = subprocess.run(enjoy, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "Loading" in result.stdout or "mosaic" in result.stdout.lower()
 
 
 def test_rl_zoo_reads_sac_yml_directly():
