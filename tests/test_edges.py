@@ -1,5 +1,6 @@
 """What a new user hits at the edges: SAC's own arguments, the public names, file modes, shape errors."""
 
+import io
 import os
 import re
 import shlex
@@ -12,7 +13,9 @@ import tomllib
 import sb3_hip3
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
+from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.peers import d3rlpy_worker
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,23 +42,20 @@ def test_atomic_writes_keep_the_umask_mode(tmp_path):
         with atomic_path(tmp_path / "a.txt") as tmp:
             tmp.write_text("x")
         model = MOSAIC("MlpPolicy", OneStepTradeoffEnv(), device="cpu")
-        import io
-
-        from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
-
         buffer = io.BytesIO()
         model.save(buffer)
         entry = PoolEntry("p", np.zeros(2), np.array([0.5, 0.5]), 0, buffer.getvalue())
         ParetoPool([entry]).save(tmp_path / "pool.zip")
+        d3rlpy_worker.write_records_csv(tmp_path / "evaluations.csv", [])
     finally:
         os.umask(previous)
-    for name in ("a.txt", "pool.zip"):
+    for name in ("a.txt", "pool.zip", "evaluations.csv"):
         assert (tmp_path / name).stat().st_mode & 0o777 == 0o644, name
     # A failed write leaves neither the file nor its temporary.
     with pytest.raises(RuntimeError), atomic_path(tmp_path / "b.txt") as tmp:
         tmp.write_text("half")
         raise RuntimeError("interrupted")
-    assert sorted(os.listdir(tmp_path)) == ["a.txt", "pool.zip"]
+    assert sorted(os.listdir(tmp_path)) == ["a.txt", "evaluations.csv", "pool.zip"]
 
 
 def test_readme_set_up_installs_what_the_test_command_needs():

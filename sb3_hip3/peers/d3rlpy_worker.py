@@ -96,6 +96,11 @@ def write_records_csv(path: str | os.PathLike, records: Sequence[Mapping[str, An
             writer.writerow(RECORD_COLUMNS)
             for record in records:
                 writer.writerow([repr(int(record["online_steps"]))] + [repr(float(record[key])) for key in RECORD_COLUMNS[1:]])
+        # mkstemp's file is private (0600): give the result the umask's mode, as any new file (the worker runs in its own
+        # venv and cannot import sb3_hip3.common.io).
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp_name, 0o666 & ~mask)
         os.replace(tmp_name, final)
     finally:
         Path(tmp_name).unlink(missing_ok=True)
