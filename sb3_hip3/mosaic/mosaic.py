@@ -322,10 +322,14 @@ class MOSAIC(SAC):
         The scale :meth:`normalize_objectives` uses now: the given bounds and horizon, the rest estimated from the
         replay buffer (kept on the model, so a loaded model normalizes as the saved one did).
         """
+        if self.reward_bounds is not None and self.utility_bounds is not None and self.horizon is not None:
+            # All given (HiP3's case): built once, not at every gradient step.
+            if self.objective_scale is None:
+                self.objective_scale = ObjectiveScale(self.reward_bounds, self.utility_bounds, self.horizon)
+            return self.objective_scale
         buffer = self.replay_buffer
         rows = 0 if buffer is None else (buffer.buffer_size if buffer.full else buffer.pos)
-        fixed = self.reward_bounds is not None and self.utility_bounds is not None and self.horizon is not None
-        if not fixed and rows > 0 and (rows >= self._scale_refresh_rows or self.objective_scale is None):
+        if rows > 0 and (rows >= self._scale_refresh_rows or self.objective_scale is None):
             estimate = self._buffer_scale()
             self.objective_scale = estimate if self.objective_scale is None else self.objective_scale.widened(estimate)
             self._scale_refresh_rows = min(2 * rows, rows + SCALE_REFRESH_ROWS)
