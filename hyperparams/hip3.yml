@@ -20,6 +20,9 @@ paper: &paper
   offline_tau: 0.005
   ent_coef: 'auto'
   max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
+  # Not in Table 6: what each arm's online SAC maximizes. 'reward' is Alg. 1 line 27; 'tradeoff' keeps the arm's
+  # reference-vector trade-off online (r + w u_hat, critic Q_r + w Q_u). Measured: benchmarks/results/switch.
+  online_objective: 'reward'
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.

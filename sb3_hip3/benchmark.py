@@ -122,6 +122,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
     "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
+    "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
 }
 #: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
 ONLINE_ONLY_KEYS = frozenset(
@@ -141,6 +142,7 @@ ONLINE_ONLY_KEYS = frozenset(
         "real_ratio",
         "gradient_steps",
         "ent_coef",
+        "online_objective",
         "eval_freq",
         "n_eval_episodes",
     )

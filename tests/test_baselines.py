@@ -235,3 +235,9 @@ def test_mbpo_load_keeps_the_fitted_normalizer_for_the_next_fit(tmp_path):
     shifted = {key: value + 3.0 if key in ("observations", "next_observations") else value for key, value in data.items()}
     loaded.ensemble.fit(shifted, max_epochs=1, refit_normalizer=False)
     torch.testing.assert_close(loaded.ensemble.input_mean, mean)
+
+
+def test_ls_pool_refuses_the_tradeoff_online_objective():
+    # Its SAC arms have no Q_u critic to keep a trade-off with.
+    with pytest.raises(ValueError, match="online_objective"):
+        LinearScalarizationPool("Hopper-v4", penalties=(0.0, 1.0), online_objective="tradeoff")

@@ -131,3 +131,16 @@ def test_bad_inputs_are_named():
         ensemble.predict(data["observations"], data["actions"][:10])
     with pytest.raises(ValueError, match="uncertainty"):
         small_ensemble(uncertainty="variance")
+
+
+def test_uncertainty_of_a_tensor_batch_is_predicts_uncertainty(fitted_ensemble):
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(40, fitted_ensemble.obs_dim)).astype(np.float32) * 3.0
+    actions = rng.uniform(-1, 1, size=(40, fitted_ensemble.action_dim)).astype(np.float32)
+    fitted_ensemble.predict_batch_size = 16  # three chunks
+    try:
+        u = fitted_ensemble.uncertainty_of(th.as_tensor(obs), th.as_tensor(actions))
+    finally:
+        fitted_ensemble.predict_batch_size = 16384
+    assert u.shape == (40,)
+    np.testing.assert_allclose(u.numpy(), fitted_ensemble.predict(obs, actions, deterministic=True)[2], rtol=1e-5)

@@ -385,3 +385,73 @@ def test_the_same_seed_reproduces_a_run_bit_for_bit(tmp_path, hopper_dataset):
     np.testing.assert_array_equal(runs[0].pool.objectives, runs[1].pool.objectives)
     assert runs[0].evaluations == runs[1].evaluations
     np.testing.assert_array_equal(runs[0].bandit_probabilities, runs[1].bandit_probabilities)
+
+
+class CriticProbe(BaseCallback):
+    """At the switch and after the last step: what SAC trains for the active arm, on a fixed batch."""
+
+    def _on_training_start(self) -> None:
+        learner = self.model
+        self.batch = learner.replay_buffer._sample_mixed(64, None)
+        self.start = self._read(learner, learner.active_arm)
+
+    def _read(self, learner, index):
+        arm = learner.arms[index]
+        obs, actions = self.batch.observations, self.batch.actions
+        with torch.no_grad():
+            return {
+                "arm": index,
+                "critic": [q.clone() for q in learner.critic(obs, actions)],
+                "q_r": [q.clone() for q in arm.policy.critic(obs, actions)],
+                "q_u": [q.clone() for q in arm.policy.critic_u(obs, actions)],
+                "bonus": None
+                if learner.replay_buffer.reward_bonus is None
+                else learner.replay_buffer.reward_bonus(obs, actions),
+                "critic_is_policys": learner.critic is arm.policy.critic,
+                "updates": int(learner.arm_updates[index]),
+            }
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        self.end = self._read(self.model, self.start["arm"])
+
+
+def test_tradeoff_arms_train_q_r_plus_weighted_q_u_on_the_reward_plus_weighted_u_hat(offline_hip3):
+    probe = CriticProbe()
+    offline_hip3.online_objective = "tradeoff"
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    finally:
+        offline_hip3.online_objective = "reward"
+    start, arm = probe.start, probe.start["arm"]
+    model = offline_hip3.arm_models[arm]
+    scale, (v_r, v_u) = model.current_objective_scale(), model.reference_vector
+    spans = (scale.reward_bounds[1] - scale.reward_bounds[0], scale.utility_bounds[1] - scale.utility_bounds[0])
+    weight = (v_u / spans[1]) / (v_r / spans[0])
+    assert model.utility_weight() == pytest.approx(weight) and weight > 0
+    # SAC's critic is Q_r + w Q_u of the arm's two offline critics ...
+    for q, q_r, q_u in zip(start["critic"], start["q_r"], start["q_u"]):
+        torch.testing.assert_close(q, q_r + weight * q_u)
+    # ... trained on the reward plus w u_hat of the online model, u_hat = exp(-u / kappa) at the env-unit action.
+    obs, actions = probe.batch.observations, probe.batch.actions
+    env_actions = model.policy.unscale_action(actions.numpy())
+    u = offline_hip3.ensemble.predict(obs.numpy(), env_actions, deterministic=True)[2]
+    expected = weight * np.exp(-u / offline_hip3.kappa_value)
+    np.testing.assert_allclose(start["bonus"].numpy()[:, 0], expected, rtol=1e-4)
+    # Both of the arm's critics learn online.
+    assert probe.end["updates"] > 0
+    assert not torch.allclose(probe.end["q_u"][0], start["q_u"][0])
+    assert not torch.allclose(probe.end["q_r"][0], start["q_r"][0])
+
+
+def test_reward_objective_is_plain_sac_on_the_reward(offline_hip3):
+    probe = CriticProbe()
+    offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    assert probe.start["critic_is_policys"] and probe.start["bonus"] is None
+
+
+def test_online_objective_must_be_known():
+    with pytest.raises(ValueError, match="online_objective"):
+        HiP3("Hopper-v4", online_objective="pessimism")

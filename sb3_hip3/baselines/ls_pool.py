@@ -26,6 +26,8 @@ class LinearScalarizationPool(HiP3):
     pool_algorithm = SAC
 
     def __init__(self, env_id: str, penalties: Sequence[float] = DEFAULT_PENALTIES, **kwargs: Any) -> None:
+        if kwargs.get("online_objective", "reward") != "reward":
+            raise ValueError("The LS pool's arms are SACs with one critic: online_objective must be 'reward'")
         kwargs["n_reference_vectors"] = len(penalties)
         super().__init__(env_id, **kwargs)
         self.penalties = tuple(float(penalty) for penalty in penalties)

@@ -103,6 +103,7 @@ HIP3_KEYS = (
     "gradient_steps",
     "ent_coef",
     "max_ent_coef",
+    "online_objective",
     "ensemble_kwargs",
     "eval_freq",
     "n_eval_episodes",

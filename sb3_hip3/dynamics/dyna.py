@@ -113,6 +113,10 @@ class MixedReplayBuffer(ReplayBuffer):
 
     :param real_ratio: fraction of each batch drawn from D_E (MBPO uses 0.05).
     Other parameters are ``ReplayBuffer``'s.
+
+    ``reward_bonus``, when set, is added to every sampled reward: a callable of the batch's observations (batch,
+    obs_dim) and stored (policy-scaled) actions (batch, action_dim) returning (batch, 1), evaluated at sampling time so
+    that it can follow a model that is retrained meanwhile (HiP3's arms add their weighted ``u_hat``).
     """
 
     def __init__(
@@ -140,8 +144,15 @@ class MixedReplayBuffer(ReplayBuffer):
         )
         self.real_ratio = real_ratio
         self.model_buffer: ModelReplayBuffer | None = None
+        self.reward_bonus: Callable[[th.Tensor, th.Tensor], th.Tensor] | None = None
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        samples = self._sample_mixed(batch_size, env)
+        if self.reward_bonus is None:
+            return samples
+        return samples._replace(rewards=samples.rewards + self.reward_bonus(samples.observations, samples.actions))
+
+    def _sample_mixed(self, batch_size: int, env: VecNormalize | None) -> ReplayBufferSamples:
         if self.model_buffer is None or self.model_buffer.size() == 0:
             return super().sample(batch_size, env=env)
         n_real = round(batch_size * self.real_ratio)

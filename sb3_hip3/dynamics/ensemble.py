@@ -441,6 +441,25 @@ class ProbabilisticEnsemble:
             return outputs[0][0], outputs[1][0], outputs[2][0]
         return outputs  # type: ignore[return-value]
 
+    @th.no_grad()
+    def uncertainty_of(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        The epistemic uncertainty u of a batch of transitions, as :meth:`predict` measures it, without sampling.
+
+        :param obs: observations, tensor (n, obs_dim).
+        :param actions: env-unit actions, tensor (n, action_dim).
+        :return: u, tensor (n,) on the ensemble's device.
+        """
+        obs, actions = obs.to(self.device, th.float32), actions.to(self.device, th.float32)
+        parts = []
+        for start in range(0, obs.shape[0], self.predict_batch_size):
+            x = self._normalize(
+                th.cat([obs[start : start + self.predict_batch_size], actions[start : start + self.predict_batch_size]], dim=1)
+            )
+            mean, logvar = self.network(x.unsqueeze(0).expand(self.n_elites, -1, -1), self.elites)
+            parts.append(self._uncertainty(mean, th.exp(0.5 * logvar)))
+        return th.cat(parts)
+
     def _predict_chunk(
         self, obs: th.Tensor, actions: th.Tensor, deterministic: bool, generator: th.Generator
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:

@@ -8,7 +8,7 @@ transition joins D_E (line 26) and the arm alone is updated by SAC on batches fr
 pieces do the acting and storing (``collect_rollouts``, one step) and the update (``SAC.train``).
 """
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,19 +18,56 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq
 from stable_baselines3.common.utils import get_parameters_by_name
+from torch import nn
 
 from sb3_hip3.common.bandits import BaseBandit
 from sb3_hip3.common.temperature import cap_entropy_coefficient
-from sb3_hip3.dynamics.dyna import DynaCallback
+from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
+
+#: u_hat(s, a) of a batch: observations (batch, obs_dim) and policy-scaled actions (batch, action_dim) to (batch, 1).
+UtilityFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
+
+
+class TradeoffCritic(nn.Module):
+    """
+    ``Q_r + w Q_u`` of a MOSAIC policy's two twin critics, read by SAC as one twin critic of the reward ``r + w u_hat``.
+
+    Both critics are registered here, so an optimizer over :meth:`parameters` trains both and a Polyak update pairs
+    each parameter with its target's (same order in the target view). The policy's own modules are unchanged: its
+    SB3 zip is the same as without the view.
+
+    :param reward_critic: the ``Q_r`` twin (SB3 ``ContinuousCritic``).
+    :param utility_critic: the ``Q_u`` twin, the same number of critics.
+    :param utility_weight: w, reward units per unit of u_hat.
+    """
+
+    def __init__(self, reward_critic: nn.Module, utility_critic: nn.Module, utility_weight: float) -> None:
+        super().__init__()
+        self.reward_critic = reward_critic
+        self.utility_critic = utility_critic
+        self.utility_weight = utility_weight
+        self.optimizer: th.optim.Optimizer | None = None
+
+    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """Each twin's ``Q_r + w Q_u``, shape (batch, 1) each."""
+        pairs = zip(self.reward_critic(observations, actions), self.utility_critic(observations, actions))
+        return tuple(q_r + self.utility_weight * q_u for q_r, q_u in pairs)
 
 
 @dataclass
 class Arm:
-    """One pool policy being fine-tuned: its networks (actor, Q_r critic pair) and its own SAC temperature."""
+    """
+    One pool policy being fine-tuned: its networks (actor, critic pair), its own SAC temperature and, when it keeps
+    its offline trade-off, the critic SAC trains (``Q_r + w Q_u``, with its target view) and the reward bonus
+    ``w u_hat`` added to every batch.
+    """
 
     policy: BasePolicy
     log_ent_coef: th.Tensor
     ent_coef_optimizer: th.optim.Adam
+    critic: TradeoffCritic | None = None
+    critic_target: TradeoffCritic | None = None
+    reward_bonus: UtilityFn | None = None
 
 
 class HierarchicalSAC(SAC):
@@ -54,6 +91,10 @@ class HierarchicalSAC(SAC):
         its reward-range units back to reward units.
     :param max_ent_coef: upper bound on every arm's temperature (Table 6: 1.0), the initial one included; ``None``:
         unbounded.
+    :param utility_fn: u_hat(s, a) of the current world model. When given, every arm that has a ``Q_u`` critic (a
+        MOSAIC policy) keeps its offline trade-off online: SAC trains ``Q_r + w Q_u`` on the reward ``r + w u_hat``,
+        w its :meth:`~sb3_hip3.mosaic.MOSAIC.utility_weight`. ``None``: every arm is plain SAC on the reward (Alg. 1
+        line 27 as written).
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -66,6 +107,7 @@ class HierarchicalSAC(SAC):
         dyna: DynaCallback,
         ent_coef_init: float | None = None,
         max_ent_coef: float | None = None,
+        utility_fn: UtilityFn | None = None,
         **kwargs: Any,
     ) -> None:
         if len(arm_models) == 0:
@@ -77,7 +119,10 @@ class HierarchicalSAC(SAC):
         super().__init__(type(first.policy), env, train_freq=1, learning_starts=0, **kwargs)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
+        if utility_fn is not None and not isinstance(self.replay_buffer, MixedReplayBuffer):
+            raise ValueError("utility_fn adds u_hat to the sampled rewards: it needs replay_buffer_class=MixedReplayBuffer")
         self.max_ent_coef = max_ent_coef
+        self.utility_fn = utility_fn
         self.bandit = bandit
         self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
@@ -149,7 +194,24 @@ class HierarchicalSAC(SAC):
         optimizer = th.optim.Adam([log_ent_coef], lr=self.lr_schedule(1))
         if self.max_ent_coef is not None:
             cap_entropy_coefficient(optimizer, log_ent_coef, self.max_ent_coef)
-        return Arm(policy, log_ent_coef, optimizer)
+        if self.utility_fn is None or not hasattr(policy, "critic_u"):
+            return Arm(policy, log_ent_coef, optimizer)
+        weight = float(model.utility_weight())
+        critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
+        critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
+        critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
+        utility_fn = self.utility_fn
+        return Arm(
+            policy, log_ent_coef, optimizer, critic, critic_target, lambda obs, actions: weight * utility_fn(obs, actions)
+        )
+
+    def _create_aliases(self) -> None:
+        super()._create_aliases()
+        arms = getattr(self, "arms", None)
+        if arms and arms[self.active_arm].critic is not None:
+            # SAC.train reads self.critic / critic_target: the trade-off view of the active arm's two critics.
+            self.critic = arms[self.active_arm].critic  # type: ignore[assignment]
+            self.critic_target = arms[self.active_arm].critic_target  # type: ignore[assignment]
 
     def select_arm(self, arm: int) -> None:
         """Make arm ``arm`` the policy that acts at the next step and that the next ``train`` updates."""
@@ -159,5 +221,7 @@ class HierarchicalSAC(SAC):
         self._create_aliases()
         self.log_ent_coef = state.log_ent_coef
         self.ent_coef_optimizer = state.ent_coef_optimizer
+        if isinstance(self.replay_buffer, MixedReplayBuffer):
+            self.replay_buffer.reward_bonus = state.reward_bonus
         self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
         self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])

@@ -15,6 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pandas as pd
+import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -32,7 +33,7 @@ from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
-from sb3_hip3.hip3.finetune import HierarchicalSAC
+from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
@@ -43,6 +44,8 @@ from sb3_hip3.mosaic.objectives import ObjectiveScale
 #: Table 6(a) offline model-rollout length per env family.
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
+#: What the arms maximize online (see HiP3's ``online_objective``).
+ONLINE_OBJECTIVES = ("tradeoff", "reward")
 #: One real step as SB3's ``ReplayBuffer.add`` takes it: obs, next_obs, action, reward, done, infos.
 Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]
 FORMAT = "sb3_hip3.HiP3/2"
@@ -97,6 +100,12 @@ class HiP3:
         alpha (in reward units), ``"auto_<x>"`` at x.
     :param max_ent_coef: Table 6's "Max SAC alpha": upper bound on the tuned temperature, offline (MOSAIC, in its
         normalized-reward units) and online; ``None``: unbounded.
+    :param online_objective: what each arm's SAC maximizes online. ``"reward"``: the real reward, Alg. 1 line 27 as
+        written. ``"tradeoff"``: the arm keeps its reference vector's trade-off, ``r + w u_hat`` with ``w`` from v and
+        the objective scale (:meth:`MOSAIC.utility_weight`), its critic ``Q_r + w Q_u`` starting from both offline
+        critics; u_hat is the online model's, so the pessimism fades where the model is retrained on real data. An
+        option, not the default, until the benchmark's ``online`` ablation decides it over seeds
+        (``benchmarks/results/switch``: on one pool, the first updates lose the pool policies either way).
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -144,6 +153,7 @@ class HiP3:
         gradient_steps: int = 15,
         ent_coef: str = "auto",
         max_ent_coef: float | None = 1.0,
+        online_objective: str = "reward",
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -164,6 +174,8 @@ class HiP3:
         reference_vectors(n_reference_vectors, tau_a, tau_b)  # bad tau_a / tau_b fail here, not after the model fit
         if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
             raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
+        if online_objective not in ONLINE_OBJECTIVES:
+            raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
             raise ValueError(f"n_online_policies ({n_online_policies}) exceeds n_offline_policies ({n_offline_policies})")
         self.config = {key: value for key, value in locals().items() if key not in ("self", "__class__")}
@@ -190,6 +202,7 @@ class HiP3:
         self.learning_rate, self.batch_size, self.gamma, self.tau = learning_rate, batch_size, gamma, tau
         self.offline_tau = tau if offline_tau is None else offline_tau
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
+        self.online_objective = online_objective
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -512,7 +525,8 @@ class HiP3:
             initial_rollout_states=INITIAL_ROLLOUT_STATES,
             seed=self.seed,
         )
-        learner = self._make_learner(venv, dyna, total_timesteps, log_dir or os.path.join(self.run_dir, "online"))
+        utility_fn = self._utility_fn(online_ensemble) if self.online_objective == "tradeoff" else None
+        learner = self._make_learner(venv, dyna, total_timesteps, log_dir or os.path.join(self.run_dir, "online"), utility_fn)
         # The selection's real steps were paid for from the budget: they are D_E's first transitions.
         assert learner.replay_buffer is not None
         for obs, next_obs, action, reward, done, infos in topk_transitions:
@@ -611,7 +625,23 @@ class HiP3:
             returns.append(total)
         return float(np.mean(returns)), transitions
 
-    def _make_learner(self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str) -> HierarchicalSAC:
+    def _utility_fn(self, ensemble: ProbabilisticEnsemble) -> UtilityFn:
+        """u_hat = exp(-u / kappa) of ``ensemble`` (retrained online in place) on policy-scaled actions."""
+        assert self.kappa_value is not None
+        kappa = self.kappa_value
+        low = th.as_tensor(self.action_space.low, dtype=th.float32)
+        span = th.as_tensor(self.action_space.high - self.action_space.low, dtype=th.float32)
+
+        def utility(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            env_actions = low.to(actions.device) + 0.5 * (actions + 1.0) * span.to(actions.device)
+            u = ensemble.uncertainty_of(observations, env_actions).to(observations.device)
+            return th.exp(-u / kappa).unsqueeze(1)
+
+        return utility
+
+    def _make_learner(
+        self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str, utility_fn: UtilityFn | None
+    ) -> HierarchicalSAC:
         assert self.bandit is not None
         learner = HierarchicalSAC(
             self.arm_models,
@@ -620,6 +650,7 @@ class HiP3:
             dyna,
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             max_ent_coef=self.max_ent_coef,
+            utility_fn=utility_fn,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             batch_size=self.batch_size,

@@ -344,6 +344,16 @@ class MOSAIC(SAC):
         """``hi_r - lo_r``: one step's reward range, the unit in which the actor sees ``Q_r`` (and alpha is measured)."""
         return self.current_objective_scale().reward_span
 
+    def utility_weight(self) -> float:
+        """
+        The weight of ``Q_u`` against ``Q_r`` that the reference vector v puts on the critics, in reward units per
+        unit of u_hat: ``(v_u / (hi_u - lo_u)) / (v_r / (hi_r - lo_r))``, so that ``Q_r + w Q_u`` is the critic of
+        ``r + w u_hat`` and its gradient that of ``v_r J_r_norm + v_u J_u_norm`` up to a positive factor.
+        """
+        scale = self.current_objective_scale()
+        v_r, v_u = (float(x) for x in self.reference_vector)
+        return (v_u / scale.utility_span) / (v_r / scale.reward_span)
+
     def normalize_objectives(self, q_r: float | th.Tensor, q_u: float | th.Tensor) -> tuple[Any, Any]:
         """
         Map discounted returns ``(J_r, J_u)`` (critic units) into the normalized objective space (see step 3).

@@ -1,0 +1,344 @@
+"""
+Where HiP3's score goes in the first online steps: a benchmark HiP3 job's online stage rerun from its committed
+offline artifacts, evaluating the bandit's policy (what the benchmark scores) and every arm alone at fixed learner
+steps, for several variants of the online stage.
+
+The benchmark's `switch.csv` shows the bandit's policy losing most of its step-0 score within 100 steps. Several causes
+can do that, and the variants take them apart:
+
+- ``default``: the benchmark's online stage as it is (SAC on the reward, Alg. 1 line 27).
+- ``frozen``: no gradient update at all (the bandit still learns and picks per state): what the per-state switching
+  between arms costs with the arms as the pool left them.
+- ``k1``: one arm (the top-K's best), so the bandit has nothing to switch between and the arm gets every update.
+- ``alpha<x>``: every arm starts its online temperature at ``x`` (reward units) instead of its offline alpha.
+- ``bandit_lr1``: LinUCB's learning rate 1 instead of 0.1 (the bandit commits faster).
+- ``critic_frozen``: every arm's critic (and target) kept at its offline weights: the actor climbs the offline Q_r.
+- ``actor_warmup<n>``: every arm's actor kept at its offline weights for the first n learner steps (critic trains).
+- ``pessimistic_actor_only``: the actor alone climbs ``Q_r + c Q_u`` of both frozen offline critics, c putting
+  ``Q_u`` in its reference vector's share (``v_u / (hi_u - lo_u)`` against ``v_r / (hi_r - lo_r)``).
+- ``tradeoff``: HiP3's ``online_objective="tradeoff"``: each arm climbs ``Q_r + w Q_u`` on ``r + w u_hat`` online.
+- ``keep_adam``: ``default``, the arms keeping their offline Adam moments (the learner clears them).
+- ``real_ratio<x>``: x of every batch from real transitions (MBPO's 0.05 in every preset).
+- ``anchor<b>``: before every real step each actor's weights move a fraction b back toward their offline values.
+- ``lr<x>``: learning rate x for every online network (Table 6: 3e-4).
+
+Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
+``length`` the mean episode length; ``saturated`` the share of action components with |a| > 0.95 in those episodes,
+``mean_abs_action`` their mean |a| (the action box is [-1, 1]).
+
+    python benchmarks/bench_switch.py --results /tmp/bench9/benchmarks/results --data-dir ../shared/datasets \\
+        --cell hopper-random --seeds 0 1 2 --tasks same --variants default frozen k1 critic_frozen \\
+        --steps 0 50 100 250 500 1000 2000 --out benchmarks/results/switch
+"""
+
+import argparse
+import copy
+import os
+import shlex
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+import torch as th
+from bench_critic_ascent import write_table
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_hip3.benchmark import Job, Layout, _hip3
+from sb3_hip3.common.evaluation import evaluation_seed
+from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.scores import normalized_score
+from sb3_hip3.data import load_dataset
+from sb3_hip3.envs import novel_env_id
+from sb3_hip3.hip3 import HiP3
+
+#: A per-step hook on the online learner (called before each real step's update), or None.
+Hook = Callable[[Any], None] | None
+
+
+class ArmProbe(BaseCallback):
+    """At the given learner steps: ``n_episodes`` deterministic episodes of the bandit's policy and of each arm."""
+
+    def __init__(
+        self, hip3: HiP3, env_id: str, task_env: str, steps: list[int], n_episodes: int, seed: int, hook: Hook = None
+    ) -> None:
+        super().__init__()
+        self.hip3, self.env_id, self.steps, self.n_episodes, self.seed = hip3, env_id, set(steps), n_episodes, seed
+        self.hook = hook
+        self.eval_env = Monitor(gym.make(task_env))
+        self.rows: list[dict[str, Any]] = []
+
+    def _score(self, predictor: Any) -> tuple[float, float, float, float]:
+        """Mean return, mean episode length, the share of action components at the bounds (|a| > 0.95), mean |a|."""
+        actions: list[np.ndarray] = []
+
+        class Recorder:
+            def predict(self, *args: Any, **kwargs: Any) -> Any:
+                action, state = predictor.predict(*args, **kwargs)
+                actions.append(np.asarray(action))
+                return action, state
+
+        self.eval_env.reset(seed=self.seed)
+        returns, lengths = evaluate_policy(
+            Recorder(), self.eval_env, self.n_episodes, deterministic=True, return_episode_rewards=True
+        )
+        magnitudes = np.abs(np.concatenate(actions))
+        return float(np.mean(returns)), float(np.mean(lengths)), float(np.mean(magnitudes > 0.95)), float(magnitudes.mean())
+
+    def _probe(self) -> None:
+        learner = self.model
+        alphas = [float(th.exp(arm.log_ent_coef.detach()).item()) for arm in learner.arms]
+        predictors: list[tuple[str, Any, float]] = [("bandit", self.hip3, float(np.mean(alphas)))]
+        predictors += [(f"arm{k}", arm.policy, alphas[k]) for k, arm in enumerate(learner.arms)]
+        for name, predictor, alpha in predictors:
+            ret, length, saturated, magnitude = self._score(predictor)
+            self.rows.append({
+                "learner_steps": learner.num_timesteps, "policy": name, "return": ret, "length": length,
+                "saturated": saturated, "mean_abs_action": magnitude,
+                "normalized_score": float(normalized_score(self.env_id, ret)), "alpha": alpha,
+                "updates": int(learner.arm_updates.sum()) if name == "bandit" else int(learner.arm_updates[int(name[3:])]),
+            })  # fmt: skip
+
+    def _on_training_start(self) -> None:
+        if self.hook is not None:
+            self.hook(self.model)
+        self._probe()
+
+    def _on_step(self) -> bool:
+        # Called inside the step's collect_rollouts: after the previous update, before this step's.
+        if self.hook is not None:
+            self.hook(self.model)
+        if self.model.num_timesteps in self.steps:
+            self._probe()
+        return True
+
+
+class _Restore:
+    """Puts the named networks of every arm back to their state at the switch, for the first ``steps`` learner steps."""
+
+    def __init__(self, networks: tuple[str, ...], steps: int | None) -> None:
+        self.networks, self.steps = networks, steps
+        self.saved: list[dict[str, Any]] | None = None
+
+    def __call__(self, learner: Any) -> None:
+        if self.saved is None:
+            self.saved = [
+                {name: copy.deepcopy(getattr(arm.policy, name).state_dict()) for name in self.networks} for arm in learner.arms
+            ]
+        if self.steps is not None and learner.num_timesteps > self.steps:
+            return
+        for arm, saved in zip(learner.arms, self.saved):
+            for name, state in saved.items():
+                getattr(arm.policy, name).load_state_dict(state)
+
+
+def _pessimistic_actor_only(hip3: HiP3) -> Hook:
+    """Replace the online update by actor steps on the offline trade-off, both offline critics frozen."""
+
+    def train(learner: Any, gradient_steps: int, batch_size: int) -> None:
+        arm, model = learner.arms[learner.active_arm], hip3.arm_models[learner.active_arm]
+        scale, (v_r, v_u) = model.current_objective_scale(), model.reference_vector
+        utility_weight = (v_u / scale.utility_span) / (v_r / scale.reward_span)
+        policy = arm.policy
+        alpha = float(th.exp(arm.log_ent_coef.detach()).item())
+        for _ in range(gradient_steps):
+            observations = learner.replay_buffer.sample(batch_size).observations
+            actions, log_prob = policy.actor.action_log_prob(observations)
+            q_r = th.min(th.cat(policy.critic(observations, actions), dim=1), dim=1)[0]
+            q_u = th.min(th.cat(policy.critic_u(observations, actions), dim=1), dim=1)[0]
+            loss = (alpha * log_prob - q_r - utility_weight * q_u).mean()
+            policy.actor.optimizer.zero_grad()
+            loss.backward()
+            policy.actor.optimizer.step()
+
+    def hook(learner: Any) -> None:
+        learner.train = lambda gradient_steps, batch_size: train(learner, gradient_steps, batch_size)
+
+    return hook
+
+
+def _keep_adam(hip3: HiP3) -> Hook:
+    """Arms keep their offline Adam moments (HierarchicalSAC clears them): the moments are restored at the first step."""
+    saved = None
+
+    def hook(learner: Any) -> None:
+        nonlocal saved
+        if saved is None:
+            saved = True
+            for arm, model in zip(learner.arms, hip3.pool_models_at_switch):
+                for name in ("actor", "critic"):
+                    getattr(arm.policy, name).optimizer.load_state_dict(model[name])
+
+    return hook
+
+
+def _snapshot_adam(hip3: HiP3) -> Hook:
+    original = hip3._select_online_policies
+
+    def select(venv: Any) -> Any:
+        models, steps, transitions = original(venv)
+        hip3.pool_models_at_switch = [
+            {name: copy.deepcopy(getattr(model.policy, name).optimizer.state_dict()) for name in ("actor", "critic")}
+            for model in models
+        ]
+        return models, steps, transitions
+
+    hip3._select_online_policies = select  # type: ignore[method-assign]
+    return _keep_adam(hip3)
+
+
+class _Anchor:
+    """Before every real step, pulls each arm's actor weights a fraction ``beta`` back toward their offline values."""
+
+    def __init__(self, beta: float) -> None:
+        self.beta = beta
+        self.saved: list[list[th.Tensor]] | None = None
+
+    def __call__(self, learner: Any) -> None:
+        if self.saved is None:
+            self.saved = [[p.detach().clone() for p in arm.policy.actor.parameters()] for arm in learner.arms]
+        with th.no_grad():
+            for arm, saved in zip(learner.arms, self.saved):
+                for parameter, offline in zip(arm.policy.actor.parameters(), saved):
+                    parameter.lerp_(offline, self.beta)
+
+
+def _variant(name: str) -> Callable[[HiP3], Hook]:
+    """The change a variant makes to the HiP3 object before fine-tuning, returning its per-step hook."""
+
+    def setting(key: str, value: Any) -> Callable[[HiP3], Hook]:
+        return lambda hip3: setattr(hip3, key, value)
+
+    if name.startswith("alpha"):
+        return setting("ent_coef", f"auto_{float(name[len('alpha') :]):g}")
+    if name.startswith("real_ratio"):
+        return setting("real_ratio", float(name[len("real_ratio") :]))
+    if name.startswith("lr"):
+        return setting("learning_rate", float(name[len("lr") :]))
+    if name.startswith("anchor"):
+        beta = float(name[len("anchor") :])
+        return lambda hip3: _Anchor(beta)
+    if name.startswith("actor_warmup"):
+        steps = int(name[len("actor_warmup") :])
+        return lambda hip3: _Restore(("actor",), steps)
+    variants: dict[str, Callable[[HiP3], Hook]] = {
+        "default": lambda hip3: None,
+        "frozen": setting("gradient_steps", 0),
+        "k1": setting("n_online_policies", 1),
+        "bandit_lr1": lambda hip3: hip3.bandit_kwargs.update(learning_rate=1.0),
+        "critic_frozen": lambda hip3: _Restore(("critic", "critic_target"), None),
+        "pessimistic_actor_only": _pessimistic_actor_only,
+        "tradeoff": setting("online_objective", "tradeoff"),
+        "keep_adam": _snapshot_adam,
+    }
+    if name not in variants:
+        raise ValueError(
+            f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>"
+        )
+    return variants[name]
+
+
+def run(
+    results: str,
+    data_dir: str | None,
+    preset: str,
+    cell: str,
+    seed: int,
+    task: str,
+    variant: str,
+    steps: list[int],
+    episodes: int,
+) -> list[dict[str, Any]]:
+    family, kind = cell.split("-", 1)
+    env_id = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}[family]
+    layout = Layout(os.path.join(results, preset), data_dir, preset)
+    job = Job("online", "hip3", env_id, kind, seed, task)
+    offline = Job("offline", "hip3", env_id, kind, seed)
+    if not os.path.exists(os.path.join(layout.offline_dir(offline), "pool.zip")):
+        raise FileNotFoundError(f"No HiP3 pool for {cell} seed {seed} under {layout.root}: run the benchmark's offline job")
+    hip3 = _hip3(job, layout, preset)
+    hip3.learn_offline(load_dataset(layout.dataset_path(env_id, kind), env_id=env_id))
+    hook = _variant(variant)(hip3)
+    task_env = env_id if task == "same" else novel_env_id(env_id)
+    probe = ArmProbe(hip3, env_id, task_env, steps, episodes, evaluation_seed(seed) or 0, hook)
+    start = time.perf_counter()
+    # The top-K rollouts' steps come out of the budget: at most one full rollout per pool policy.
+    total = len(hip3.pool) * hip3.topk_rollouts * hip3.topk_horizon + max(steps) + 1
+    hip3.finetune(
+        task_env, total, callback=probe, log_dir=os.path.join(layout.root, "switch-probe", f"{cell}-{seed}-{task}-{variant}")
+    )
+    wall = time.perf_counter() - start
+    return [{"variant": variant, "task": task, "seed": seed, **row, "wall_s": wall} for row in probe.rows]
+
+
+def _markdown(summary: pd.DataFrame, digits: int = 1) -> list[str]:
+    """The pivot (rows: variant, task, policy; columns: learner steps) as a markdown table."""
+    steps = [str(step) for step in summary.columns]
+    lines = ["| variant | task | policy | " + " | ".join(steps) + " |", "|---|---|---|" + "---|" * len(steps)]
+    for (variant, task, policy), row in summary.iterrows():
+        lines.append(f"| {variant} | {task} | {policy} | " + " | ".join(f"{value:.{digits}f}" for value in row) + " |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
+    parser.add_argument("--data-dir", default=None, help="the benchmark's --data-dir (ready datasets)")
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--cell", default="hopper-random")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--tasks", nargs="+", default=["same", "novel"])
+    parser.add_argument("--variants", nargs="+", default=["default", "frozen", "k1"])
+    parser.add_argument("--steps", type=int, nargs="+", default=[0, 50, 100, 250, 500, 1000])
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--out", default=None, help="folder for switch.csv (appended, resumable) and switch.md")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    warnings.filterwarnings("ignore", message="Mean of empty slice")
+    warnings.filterwarnings("ignore", message="invalid value encountered")
+    csv_path = None if args.out is None else os.path.join(args.out, f"{args.cell}.csv")
+    table = pd.read_csv(csv_path) if csv_path and os.path.exists(csv_path) else pd.DataFrame()
+    for seed in args.seeds:
+        for task in args.tasks:
+            for variant in args.variants:
+                if len(table) and ((table.seed == seed) & (table.task == task) & (table.variant == variant)).any():
+                    continue
+                rows = run(args.results, args.data_dir, args.preset, args.cell, seed, task, variant, args.steps, args.episodes)
+                table = pd.concat([table, pd.DataFrame(rows)], ignore_index=True)
+                print(pd.DataFrame(rows).to_string(index=False), flush=True)
+                if csv_path is not None:
+                    os.makedirs(args.out, exist_ok=True)
+                    with atomic_path(csv_path) as tmp:
+                        table.to_csv(tmp, index=False)
+    if args.out is None:
+        return
+    lines = [
+        f"# The first online steps of HiP3, per arm ({args.preset}, {args.cell})",
+        "",
+        *__doc__.strip().splitlines()[:-3],
+        f"`{shlex.join(['python', *sys.argv])}`",
+    ]
+    captions = {
+        "normalized_score": "Mean normalized score",
+        "length": "Mean episode length",
+        "mean_abs_action": "Mean |action| (the action box is [-1, 1])",
+    }
+    for column, caption in captions.items():
+        rows = table.dropna(subset=[column]) if column in table else table.iloc[:0]
+        if rows.empty:
+            continue
+        summary = rows.pivot_table(index=["variant", "task", "policy"], columns="learner_steps", values=column, aggfunc="mean")
+        seeds = sorted(rows.seed.unique().tolist())
+        lines += ["", f"{caption} over seeds {seeds} ({args.episodes} episodes each) at each learner step:", ""]
+        lines += _markdown(summary, digits=2 if column == "mean_abs_action" else 1)
+    write_table(lines, os.path.join(args.out, f"{args.cell}.md"), append=False)
+
+
+if __name__ == "__main__":
+    main()
