@@ -19,7 +19,8 @@ can do that, and the variants take them apart:
 - ``tradeoff``: HiP3's ``online_objective="tradeoff"``: each arm climbs ``Q_r + w Q_u`` on ``r + w u_hat`` online.
 - ``keep_adam``: ``default``, the arms keeping their offline Adam moments (the learner clears them).
 - ``real_ratio<x>``: x of every batch from real transitions (MBPO's 0.05 in every preset).
-- ``anchor<b>``: before every real step each actor's weights move a fraction b back toward their offline values.
+- ``anchor<b>[@<n>]``: HiP3's ``anchor_coef=b`` (and ``anchor_steps=n``): after each update the trained arm's actor
+  moves the fraction b of the way back to its pool policy.
 - ``lr<x>``: learning rate x for every online network (Table 6: 3e-4).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
@@ -193,22 +194,6 @@ def _snapshot_adam(hip3: HiP3) -> Hook:
     return _keep_adam(hip3)
 
 
-class _Anchor:
-    """Before every real step, pulls each arm's actor weights a fraction ``beta`` back toward their offline values."""
-
-    def __init__(self, beta: float) -> None:
-        self.beta = beta
-        self.saved: list[list[th.Tensor]] | None = None
-
-    def __call__(self, learner: Any) -> None:
-        if self.saved is None:
-            self.saved = [[p.detach().clone() for p in arm.policy.actor.parameters()] for arm in learner.arms]
-        with th.no_grad():
-            for arm, saved in zip(learner.arms, self.saved):
-                for parameter, offline in zip(arm.policy.actor.parameters(), saved):
-                    parameter.lerp_(offline, self.beta)
-
-
 def _variant(name: str) -> Callable[[HiP3], Hook]:
     """The change a variant makes to the HiP3 object before fine-tuning, returning its per-step hook."""
 
@@ -222,8 +207,13 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name.startswith("lr"):
         return setting("learning_rate", float(name[len("lr") :]))
     if name.startswith("anchor"):
-        beta = float(name[len("anchor") :])
-        return lambda hip3: _Anchor(beta)
+        coef, _, steps = name[len("anchor") :].partition("@")
+
+        def anchored(hip3: HiP3) -> Hook:
+            hip3.anchor_coef, hip3.anchor_steps = float(coef), int(steps) if steps else None
+            return None
+
+        return anchored
     if name.startswith("actor_warmup"):
         steps = int(name[len("actor_warmup") :])
         return lambda hip3: _Restore(("actor",), steps)

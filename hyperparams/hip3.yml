@@ -23,6 +23,10 @@ paper: &paper
   # Not in Table 6: what each arm's online SAC maximizes. 'reward' is Alg. 1 line 27; 'tradeoff' keeps the arm's
   # reference-vector trade-off online (r + w u_hat, critic Q_r + w Q_u). Measured: benchmarks/results/switch.
   online_objective: 'reward'
+  # Not in the paper: after each online update the trained arm's actor moves anchor_coef of the way back to its pool
+  # policy, the fraction falling to 0 over anchor_steps real steps (null: constant). 0: Alg. 1.
+  anchor_coef: 0.0
+  anchor_steps: null
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.

@@ -123,6 +123,12 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
     "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
+    # mini's budget: 10,000 real steps, the decaying anchor released at half of it.
+    "anchor": {
+        "anchor=0": {"anchor_coef": 0.0},
+        "anchor=0.5": {"anchor_coef": 0.5},
+        "anchor=0.5 to 0 over 5000": {"anchor_coef": 0.5, "anchor_steps": 5000},
+    },
 }
 #: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
 ONLINE_ONLY_KEYS = frozenset(
@@ -143,6 +149,8 @@ ONLINE_ONLY_KEYS = frozenset(
         "gradient_steps",
         "ent_coef",
         "online_objective",
+        "anchor_coef",
+        "anchor_steps",
         "eval_freq",
         "n_eval_episodes",
     )

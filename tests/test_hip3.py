@@ -1,5 +1,6 @@
 import os
 import zipfile
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +16,7 @@ from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
+from sb3_hip3.hip3.finetune import HierarchicalSAC
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -455,3 +457,46 @@ def test_reward_objective_is_plain_sac_on_the_reward(offline_hip3):
 def test_online_objective_must_be_known():
     with pytest.raises(ValueError, match="online_objective"):
         HiP3("Hopper-v4", online_objective="pessimism")
+
+
+class ActorProbe(BaseCallback):
+    """Every arm's actor weights at the switch and at the end, and the updates each arm received."""
+
+    def _on_training_start(self) -> None:
+        self.start = [[p.detach().clone() for p in arm.policy.actor.parameters()] for arm in self.model.arms]
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        self.end = [[p.detach().clone() for p in arm.policy.actor.parameters()] for arm in self.model.arms]
+        self.updates = self.model.arm_updates.copy()
+
+
+@pytest.mark.parametrize("anchor_coef", [0.0, 1.0])
+def test_the_anchor_pulls_each_trained_actor_back_to_its_pool_policy(offline_hip3, anchor_coef):
+    probe = ActorProbe()
+    offline_hip3.anchor_coef = anchor_coef
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    finally:
+        offline_hip3.anchor_coef = 0.0
+    trained = [k for k, updates in enumerate(probe.updates) if updates > 0]
+    assert trained
+    for k in trained:
+        same = all(torch.allclose(a, b) for a, b in zip(probe.start[k], probe.end[k]))
+        # b = 0: SAC moves the actor; b = 1: every update is undone, the arm acts as its pool policy.
+        assert same == (anchor_coef == 1.0)
+
+
+def test_the_anchor_falls_linearly_to_zero_over_anchor_steps():
+    schedule = SimpleNamespace(anchor_coef=0.5, anchor_steps=100)
+    fractions = [HierarchicalSAC.anchor_fraction(schedule, t) for t in (0, 50, 100, 200)]  # type: ignore[arg-type]
+    assert fractions == pytest.approx([0.5, 0.25, 0.0, 0.0])
+    assert HierarchicalSAC.anchor_fraction(SimpleNamespace(anchor_coef=0.5, anchor_steps=None), 10**6) == 0.5  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kwargs", [{"anchor_coef": 1.5}, {"anchor_coef": -0.1}, {"anchor_steps": 0}])
+def test_the_anchor_settings_are_checked(kwargs):
+    with pytest.raises(ValueError, match="anchor"):
+        HiP3("Hopper-v4", **kwargs)

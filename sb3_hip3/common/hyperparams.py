@@ -104,6 +104,8 @@ HIP3_KEYS = (
     "ent_coef",
     "max_ent_coef",
     "online_objective",
+    "anchor_coef",
+    "anchor_steps",
     "ensemble_kwargs",
     "eval_freq",
     "n_eval_episodes",

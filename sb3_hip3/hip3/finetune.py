@@ -10,7 +10,7 @@ pieces do the acting and storing (``collect_rollouts``, one step) and the update
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -68,6 +68,8 @@ class Arm:
     critic: TradeoffCritic | None = None
     critic_target: TradeoffCritic | None = None
     reward_bonus: UtilityFn | None = None
+    #: The actor's parameters at the switch (what :meth:`HierarchicalSAC.anchor` pulls it back toward).
+    offline_actor: list[th.Tensor] | None = None
 
 
 class HierarchicalSAC(SAC):
@@ -95,6 +97,11 @@ class HierarchicalSAC(SAC):
         MOSAIC policy) keeps its offline trade-off online: SAC trains ``Q_r + w Q_u`` on the reward ``r + w u_hat``,
         w its :meth:`~sb3_hip3.mosaic.MOSAIC.utility_weight`. ``None``: every arm is plain SAC on the reward (Alg. 1
         line 27 as written).
+    :param anchor_coef: b_0: after each update, the trained arm's actor weights move the fraction b_t of the way back
+        to their values at the switch (``theta <- theta + b_t (theta_0 - theta)``, weight decay toward the pool
+        policy); 0 (default, Alg. 1): no anchor.
+    :param anchor_steps: b_t falls linearly from b_0 to 0 over this many real steps after the switch; ``None``: b_0
+        throughout.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -108,8 +115,14 @@ class HierarchicalSAC(SAC):
         ent_coef_init: float | None = None,
         max_ent_coef: float | None = None,
         utility_fn: UtilityFn | None = None,
+        anchor_coef: float = 0.0,
+        anchor_steps: int | None = None,
         **kwargs: Any,
     ) -> None:
+        if not 0.0 <= anchor_coef <= 1.0:
+            raise ValueError(f"anchor_coef is a fraction of the way back to the switch, in [0, 1]: got {anchor_coef}")
+        if anchor_steps is not None and anchor_steps <= 0:
+            raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if len(arm_models) == 0:
             raise ValueError("HierarchicalSAC needs at least one arm")
         if bandit.n_arms != len(arm_models):
@@ -123,6 +136,7 @@ class HierarchicalSAC(SAC):
             raise ValueError("utility_fn adds u_hat to the sampled rewards: it needs replay_buffer_class=MixedReplayBuffer")
         self.max_ent_coef = max_ent_coef
         self.utility_fn = utility_fn
+        self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
         self.bandit = bandit
         self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
@@ -174,6 +188,7 @@ class HierarchicalSAC(SAC):
             reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
             self.bandit.update(arm, state, reward)  # line 25
             self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
+            self.anchor(arm, t)
             self.arm_updates[arm] += self.gradient_steps
             self.logger.record("bandit/arm", arm)
             for k, updates in enumerate(self.arm_updates.tolist()):
@@ -194,16 +209,36 @@ class HierarchicalSAC(SAC):
         optimizer = th.optim.Adam([log_ent_coef], lr=self.lr_schedule(1))
         if self.max_ent_coef is not None:
             cap_entropy_coefficient(optimizer, log_ent_coef, self.max_ent_coef)
+        offline_actor = [p.detach().clone() for p in policy.actor.parameters()] if self.anchor_coef > 0 else None
         if self.utility_fn is None or not hasattr(policy, "critic_u"):
-            return Arm(policy, log_ent_coef, optimizer)
+            return Arm(policy, log_ent_coef, optimizer, offline_actor=offline_actor)
         weight = float(model.utility_weight())
         critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
         critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
         critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
         utility_fn = self.utility_fn
-        return Arm(
-            policy, log_ent_coef, optimizer, critic, critic_target, lambda obs, actions: weight * utility_fn(obs, actions)
-        )
+
+        def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            return weight * utility_fn(observations, actions)
+
+        return Arm(policy, log_ent_coef, optimizer, critic, critic_target, bonus, offline_actor)
+
+    def anchor_fraction(self, t: int) -> float:
+        """b_t, the fraction of the way back to the switch an arm's actor moves after its update at real step t."""
+        if self.anchor_steps is None:
+            return self.anchor_coef
+        return self.anchor_coef * max(0.0, 1.0 - t / self.anchor_steps)
+
+    @th.no_grad()
+    def anchor(self, arm: int, t: int) -> None:
+        """Pull arm ``arm``'s actor weights the fraction b_t back toward their values at the switch."""
+        fraction = self.anchor_fraction(t)
+        offline = self.arms[arm].offline_actor
+        if fraction <= 0.0 or offline is None:
+            return
+        actor = cast(nn.Module, self.arms[arm].policy.actor)
+        for parameter, start in zip(actor.parameters(), offline):
+            parameter.lerp_(start, fraction)
 
     def _create_aliases(self) -> None:
         super()._create_aliases()

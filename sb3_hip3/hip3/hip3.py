@@ -106,6 +106,11 @@ class HiP3:
         critics; u_hat is the online model's, so the pessimism fades where the model is retrained on real data. An
         option, not the default, until the benchmark's ``online`` ablation decides it over seeds
         (``benchmarks/results/switch``: on one pool, the first updates lose the pool policies either way).
+    :param anchor_coef: after each online update the trained arm's actor weights move this fraction of the way back
+        to the pool policy's (decaying to 0 over ``anchor_steps`` real steps; ``None``: constant); 0 (Alg. 1): none.
+        Not in the paper: it holds a pool policy through SAC's first steps, which otherwise lose it
+        (``benchmarks/results/switch``).
+    :param anchor_steps: see ``anchor_coef``.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -154,6 +159,8 @@ class HiP3:
         ent_coef: str = "auto",
         max_ent_coef: float | None = 1.0,
         online_objective: str = "reward",
+        anchor_coef: float = 0.0,
+        anchor_steps: int | None = None,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -174,6 +181,10 @@ class HiP3:
         reference_vectors(n_reference_vectors, tau_a, tau_b)  # bad tau_a / tau_b fail here, not after the model fit
         if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
             raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
+        if not 0.0 <= anchor_coef <= 1.0:
+            raise ValueError(f"anchor_coef is a fraction of the way back to the pool policy, in [0, 1]: got {anchor_coef}")
+        if anchor_steps is not None and anchor_steps <= 0:
+            raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -203,6 +214,7 @@ class HiP3:
         self.offline_tau = tau if offline_tau is None else offline_tau
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.online_objective = online_objective
+        self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -651,6 +663,8 @@ class HiP3:
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             max_ent_coef=self.max_ent_coef,
             utility_fn=utility_fn,
+            anchor_coef=self.anchor_coef,
+            anchor_steps=self.anchor_steps,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             batch_size=self.batch_size,
