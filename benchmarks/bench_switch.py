@@ -1,7 +1,8 @@
 """
-Where HiP3's score goes in the first online steps: a benchmark HiP3 job's online stage rerun from its committed
-offline artifacts, evaluating the bandit's policy (what the benchmark scores) and every arm alone at fixed learner
-steps, for several variants of the online stage.
+Where HiP3's score goes in the first online steps: a benchmark HiP3 job's online stage rerun from its offline
+artifacts (the pool is built, as the benchmark's own online job would, where the results root lacks it), evaluating
+the bandit's policy (what the benchmark scores) and every arm alone at fixed learner steps, for several variants of
+the online stage.
 
 The benchmark's `switch.csv` shows the bandit's policy losing most of its step-0 score within 100 steps. Several causes
 can do that, and the variants take them apart:
@@ -27,9 +28,10 @@ Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature
 ``length`` the mean episode length; ``saturated`` the share of action components with |a| > 0.95 in those episodes,
 ``mean_abs_action`` their mean |a| (the action box is [-1, 1]).
 
-    python benchmarks/bench_switch.py --results /tmp/bench9/benchmarks/results --data-dir ../shared/datasets \\
-        --cell hopper-random --seeds 0 1 2 --tasks same --variants default frozen k1 critic_frozen \\
-        --steps 0 50 100 250 500 1000 2000 --out benchmarks/results/switch
+    python benchmarks/bench_switch.py --results <benchmark results root> --data-dir ../shared/datasets \\
+        --cell hopper-random --seeds 0 --tasks same --variants frozen k1 alpha0.05 alpha1e-06 critic_frozen \\
+        actor_warmup500 lr3e-5 pessimistic_actor_only tradeoff keep_adam real_ratio0.5 --out benchmarks/results/switch
+    python benchmarks/bench_switch.py ... --seeds 0 1 2 --variants default anchor0.5 --out benchmarks/results/switch
 """
 
 import argparse
@@ -249,9 +251,6 @@ def run(
     env_id = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}[family]
     layout = Layout(os.path.join(results, preset), data_dir, preset)
     job = Job("online", "hip3", env_id, kind, seed, task)
-    offline = Job("offline", "hip3", env_id, kind, seed)
-    if not os.path.exists(os.path.join(layout.offline_dir(offline), "pool.zip")):
-        raise FileNotFoundError(f"No HiP3 pool for {cell} seed {seed} under {layout.root}: run the benchmark's offline job")
     hip3 = _hip3(job, layout, preset)
     hip3.learn_offline(load_dataset(layout.dataset_path(env_id, kind), env_id=env_id))
     hook = _variant(variant)(hip3)
@@ -267,12 +266,16 @@ def run(
     return [{"variant": variant, "task": task, "seed": seed, **row, "wall_s": wall} for row in probe.rows]
 
 
-def _markdown(summary: pd.DataFrame, digits: int = 1) -> list[str]:
-    """The pivot (rows: variant, task, policy; columns: learner steps) as a markdown table."""
+def _markdown(rows: pd.DataFrame, column: str, digits: int = 1) -> list[str]:
+    """Mean of ``column`` over seeds, one row per (variant, task, policy), one column per learner step."""
+    keys = ["variant", "task", "policy"]
+    summary = rows.pivot_table(index=keys, columns="learner_steps", values=column, aggfunc="mean")
+    seeds = rows.groupby(keys)["seed"].nunique()
     steps = [str(step) for step in summary.columns]
-    lines = ["| variant | task | policy | " + " | ".join(steps) + " |", "|---|---|---|" + "---|" * len(steps)]
+    lines = ["| variant | task | policy | seeds | " + " | ".join(steps) + " |", "|---|---|---|---|" + "---|" * len(steps)]
     for (variant, task, policy), row in summary.iterrows():
-        lines.append(f"| {variant} | {task} | {policy} | " + " | ".join(f"{value:.{digits}f}" for value in row) + " |")
+        values = " | ".join("-" if np.isnan(value) else f"{value:.{digits}f}" for value in row)
+        lines.append(f"| {variant} | {task} | {policy} | {seeds[(variant, task, policy)]} | {values} |")
     return lines
 
 
@@ -311,7 +314,7 @@ def main() -> None:
     lines = [
         f"# The first online steps of HiP3, per arm ({args.preset}, {args.cell})",
         "",
-        *__doc__.strip().splitlines()[:-3],
+        *__doc__.strip().splitlines()[:-5],
         f"`{shlex.join(['python', *sys.argv])}`",
     ]
     captions = {
@@ -323,10 +326,8 @@ def main() -> None:
         rows = table.dropna(subset=[column]) if column in table else table.iloc[:0]
         if rows.empty:
             continue
-        summary = rows.pivot_table(index=["variant", "task", "policy"], columns="learner_steps", values=column, aggfunc="mean")
-        seeds = sorted(rows.seed.unique().tolist())
-        lines += ["", f"{caption} over seeds {seeds} ({args.episodes} episodes each) at each learner step:", ""]
-        lines += _markdown(summary, digits=2 if column == "mean_abs_action" else 1)
+        lines += ["", f"{caption} over the seeds run ({args.episodes} episodes each) at each learner step:", ""]
+        lines += _markdown(rows, column, digits=2 if column == "mean_abs_action" else 1)
     write_table(lines, os.path.join(args.out, f"{args.cell}.md"), append=False)
 
 
