@@ -188,7 +188,7 @@ class HierarchicalSAC(SAC):
             reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
             self.bandit.update(arm, state, reward)  # line 25
             self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
-            self.anchor(arm, t)
+            self.anchor(arm, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
             self.arm_updates[arm] += self.gradient_steps
             self.logger.record("bandit/arm", arm)
             for k, updates in enumerate(self.arm_updates.tolist()):
