@@ -451,21 +451,20 @@ class ProbabilisticEnsemble:
         :return: u, tensor (n,) on the ensemble's device.
         """
         obs, actions = obs.to(self.device, th.float32), actions.to(self.device, th.float32)
-        parts = []
-        for start in range(0, obs.shape[0], self.predict_batch_size):
-            x = self._normalize(
-                th.cat([obs[start : start + self.predict_batch_size], actions[start : start + self.predict_batch_size]], dim=1)
-            )
-            mean, logvar = self.network(x.unsqueeze(0).expand(self.n_elites, -1, -1), self.elites)
-            parts.append(self._uncertainty(mean, th.exp(0.5 * logvar)))
-        return th.cat(parts)
+        step = self.predict_batch_size
+        chunks = (self._elite_outputs(obs[i : i + step], actions[i : i + step]) for i in range(0, obs.shape[0], step))
+        return th.cat([self._uncertainty(mean, std) for mean, std in chunks])
+
+    def _elite_outputs(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """The elites' means and stds of the (normalized-input) model outputs, each (n_elites, n, obs_dim + 1)."""
+        x = self._normalize(th.cat([obs, actions], dim=1))
+        mean, logvar = self.network(x.unsqueeze(0).expand(self.n_elites, -1, -1), self.elites)
+        return mean, th.exp(0.5 * logvar)
 
     def _predict_chunk(
         self, obs: th.Tensor, actions: th.Tensor, deterministic: bool, generator: th.Generator
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        x = self._normalize(th.cat([obs, actions], dim=1))
-        mean, logvar = self.network(x.unsqueeze(0).expand(self.n_elites, -1, -1), self.elites)
-        std = th.exp(0.5 * logvar)
+        mean, std = self._elite_outputs(obs, actions)
         uncertainty = self._uncertainty(mean, std)
         if deterministic:
             output = mean.mean(dim=0)
