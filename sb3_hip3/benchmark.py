@@ -155,6 +155,10 @@ ONLINE_ONLY_KEYS = frozenset(
         "n_eval_episodes",
     )
 )
+#: Opt-in HiP3 settings at the value that leaves Algorithm 1 as it was before the option existed. A job's settings leave
+#: them out, so adding such an option keeps the results made without it (the code path is the same; a change of that
+#: path bumps the method's revision instead).
+NEUTRAL_SETTINGS: dict[str, Any] = {"online_objective": "reward", "anchor_coef": 0.0, "anchor_steps": None}
 
 
 @dataclass(frozen=True)
@@ -274,7 +278,7 @@ def method_settings(job: Job, preset: str) -> dict[str, Any]:
         settings = {key: settings[key] for key in keys}
     if job.kind == "offline":
         settings = {key: value for key, value in settings.items() if key not in ONLINE_ONLY_KEYS}
-    return settings
+    return {key: value for key, value in settings.items() if key not in NEUTRAL_SETTINGS or value != NEUTRAL_SETTINGS[key]}
 
 
 def settings_hash(job: Job, preset: str) -> str:

@@ -173,6 +173,9 @@ def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
     assert edited("bandit_kwargs", {"omega": 2.0}) == {"hip3": True, "sac": False, "mbpo": False, "mopo_mbpo": False}
     assert edited("real_ratio", 0.5) == {"hip3": True, "sac": False, "mbpo": True, "mopo_mbpo": True}
     assert edited("learning_rate", 1e-3) == {"hip3": True, "sac": True, "mbpo": True, "mopo_mbpo": True}
+    # An opt-in option at its neutral value is not in the hash (results made before it existed stay); any other value is.
+    assert edited("anchor_coef", 0.0)["hip3"] is False and edited("anchor_coef", 0.5)["hip3"] is True
+    assert edited("online_objective", "tradeoff")["hip3"] is True
     monkeypatch.setattr(benchmark, "preset_settings", original)
     # A method's code revision is part of its hash only.
     monkeypatch.setitem(benchmark.METHOD_REVISIONS, "sac", benchmark.METHOD_REVISIONS["sac"] + 1)
