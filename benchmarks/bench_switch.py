@@ -23,6 +23,8 @@ can do that, and the variants take them apart:
 - ``anchor<b>[@<n>]``: HiP3's ``anchor_coef=b`` (and ``anchor_steps=n``): after each update the trained arm's actor
   moves the fraction b of the way back to its pool policy.
 - ``lr<x>``: learning rate x for every online network (Table 6: 3e-4).
+- ``topk_horizon<h>``: the top-K selection's real rollouts cut at h steps (mini: 100; ``bench_topk.py``).
+- ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
 ``length`` the mean episode length; ``saturated`` the share of action components with |a| > 0.95 in those episodes,
@@ -198,6 +200,19 @@ def _snapshot_adam(hip3: HiP3) -> Hook:
 
 def _variant(name: str) -> Callable[[HiP3], Hook]:
     """The change a variant makes to the HiP3 object before fine-tuning, returning its per-step hook."""
+    if "+" in name:
+        parts = [_variant(part) for part in name.split("+")]
+
+        def combined(hip3: HiP3) -> Hook:
+            hooks = [hook for hook in (part(hip3) for part in parts) if hook is not None]
+
+            def run_all(learner: Any) -> None:
+                for hook in hooks:
+                    hook(learner)
+
+            return run_all if hooks else None
+
+        return combined
 
     def setting(key: str, value: Any) -> Callable[[HiP3], Hook]:
         return lambda hip3: setattr(hip3, key, value)
@@ -206,6 +221,8 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         return setting("ent_coef", f"auto_{float(name[len('alpha') :]):g}")
     if name.startswith("real_ratio"):
         return setting("real_ratio", float(name[len("real_ratio") :]))
+    if name.startswith("topk_horizon"):
+        return setting("topk_horizon", int(name[len("topk_horizon") :]))
     if name.startswith("lr"):
         return setting("learning_rate", float(name[len("lr") :]))
     if name.startswith("anchor"):
@@ -231,7 +248,8 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     }
     if name not in variants:
         raise ValueError(
-            f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>"
+            f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
+            "topk_horizon<h>, <a>+<b>"
         )
     return variants[name]
 

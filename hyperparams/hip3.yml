@@ -102,7 +102,8 @@ midi:
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_timesteps: 30000
   n_online_policies: 3
-  topk_horizon: 100               # 20 policies x 100 steps: 7% of the budget
+  topk_horizon: 500               # cut at 100 steps the rollouts rank a policy that moves and then falls above one that stays up:
+                                  # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
   fqe_kwargs: "dict(n_steps=1000)"
   model_train_freq: 1000
   online_rollout_batch_size: 10000
@@ -124,7 +125,8 @@ mini:
   n_model_eval_rollouts: 20
   n_timesteps: 10000
   n_online_policies: 3
-  topk_horizon: 100               # 10 policies x 100 steps: 10% of the budget, as 100 x 100 is of the paper's
+  topk_horizon: 500               # cut at 100 steps the rollouts rank a policy that moves and then falls above one that stays up:
+                                  # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000

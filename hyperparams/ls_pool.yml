@@ -80,7 +80,7 @@ midi:
   offline_tau: 0.02
   n_timesteps: 30000
   n_online_policies: 3
-  topk_horizon: 100
+  topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
   fqe_kwargs: "dict(n_steps=1000)"
   model_train_freq: 1000
   online_rollout_batch_size: 10000
@@ -100,7 +100,7 @@ mini:
   n_model_eval_rollouts: 20
   n_timesteps: 10000
   n_online_policies: 3
-  topk_horizon: 100
+  topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000

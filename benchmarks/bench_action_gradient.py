@@ -1,0 +1,115 @@
+"""
+Why the online actor leaves the pool policy at once: at the switch, which way each pool policy's offline critics pull
+its action, and how hard.
+
+On dataset states s, at the policy's mean action a = mu(s) (the action box is [-1, 1]), per pool policy: the norms of
+the action gradients of ``Q_r`` (what Alg. 1 line 27's actor climbs) and of ``w Q_u`` (the brake that
+``online_objective="tradeoff"`` keeps, ``w = MOSAIC.utility_weight()``), their cosine, and the change of ``Q_r`` and of
+``w Q_u`` when the action moves to the corner the ``Q_r`` gradient points at (``a' = sign(grad_a Q_r)``): if the
+first gain outweighs the second loss, both online objectives drive the actor to saturated actions. Twin critics are
+read as SAC's actor reads them (the minimum).
+
+    python benchmarks/bench_action_gradient.py --results <benchmark results root> --data-dir ../shared/datasets \\
+        --cell hopper-random --seeds 0 1 2 --out benchmarks/results/switch/action-gradient.md
+"""
+
+import argparse
+import glob
+import os
+import shlex
+import sys
+
+import numpy as np
+import pandas as pd
+import torch as th
+from bench_critic_ascent import write_table
+
+from sb3_hip3.data import load_dataset
+from sb3_hip3.hip3.pool import ParetoPool
+from sb3_hip3.mosaic import MOSAIC
+
+ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+
+
+def twin_min(critic: th.nn.Module, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """min over the twin critics, shape (batch,)."""
+    return th.min(th.cat(critic(observations, actions), dim=1), dim=1)[0]
+
+
+def action_pull(model: MOSAIC, observations: th.Tensor) -> dict[str, float]:
+    """The gradient norms, cosine and corner changes of ``Q_r`` and ``w Q_u`` at the policy's mean action."""
+    policy, weight = model.policy, float(model.utility_weight())
+    with th.no_grad():
+        actions = policy.actor(observations, deterministic=True)
+    actions = actions.clone().requires_grad_(True)
+    (grad_r,) = th.autograd.grad(twin_min(policy.critic, observations, actions).sum(), actions)
+    (grad_u,) = th.autograd.grad(weight * twin_min(policy.critic_u, observations, actions).sum(), actions)
+    corner = th.sign(grad_r)
+    with th.no_grad():
+        gain_r = twin_min(policy.critic, observations, corner) - twin_min(policy.critic, observations, actions)
+        gain_u = weight * (twin_min(policy.critic_u, observations, corner) - twin_min(policy.critic_u, observations, actions))
+    cosine = th.nn.functional.cosine_similarity(grad_r, grad_u, dim=1)
+    return {
+        "w": weight,
+        "mean_abs_action": float(actions.detach().abs().mean()),
+        "grad_q_r": float(grad_r.norm(dim=1).mean()),
+        "grad_w_q_u": float(grad_u.norm(dim=1).mean()),
+        "cosine": float(cosine.mean()),
+        "corner_gain_q_r": float(gain_r.mean()),
+        "corner_gain_w_q_u": float(gain_u.mean()),
+        "corner_wins": float(((gain_r + gain_u) > 0).float().mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's pools")
+    parser.add_argument("--data-dir", required=True, help="the benchmark's --data-dir (ready datasets)")
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--cell", default="hopper-random")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--states", type=int, default=2048, help="dataset states per policy")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    env_id = ENV_IDS[args.cell.split("-", 1)[0]]
+    dataset = load_dataset(os.path.join(args.data_dir, f"{args.cell}.npz"), env_id=env_id)
+    rng = np.random.default_rng(0)
+    index = rng.choice(len(dataset.observations), size=args.states, replace=False)
+    observations = th.as_tensor(dataset.observations[index], dtype=th.float32)
+    rows = []
+    for seed in args.seeds:
+        pattern = os.path.join(args.results, args.preset, "artifacts", args.cell, f"seed{seed}", "hip3-*", "pool.zip")
+        paths = sorted(glob.glob(pattern))
+        if not paths:
+            raise FileNotFoundError(f"No HiP3 pool under {pattern}: run the benchmark's offline job first")
+        for entry in ParetoPool.load(paths[0]):
+            model = entry.load_model("cpu", MOSAIC)
+            assert isinstance(model, MOSAIC)
+            rows.append({"seed": seed, "policy": entry.name, "v1": float(entry.reference_vector[0]),
+                         **action_pull(model, observations)})  # fmt: skip
+    table = pd.DataFrame(rows)
+    lines = [
+        f"# The offline critics' pull on the action at the switch ({args.preset}, {args.cell}, seeds {args.seeds})",
+        "",
+        *__doc__.strip().splitlines()[:-3],
+        f"`{shlex.join(['python', *sys.argv])}`",
+        "",
+        f"Means over {args.states} dataset states, one row per pool policy (corner wins: the share of states where "
+        "`Q_r + w Q_u` is higher at the corner than at the policy's action):",
+        "",
+        "| seed | policy | v1 | w | mean abs action | grad Q_r | grad w Q_u | cosine | corner gain Q_r | corner gain w Q_u "
+        "| corner wins |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in table.itertuples():
+        lines.append(
+            f"| {row.seed} | {row.policy} | {row.v1:.2f} | {row.w:.2f} | {row.mean_abs_action:.2f} | {row.grad_q_r:.2f} | "
+            f"{row.grad_w_q_u:.2f} | {row.cosine:.2f} | {row.corner_gain_q_r:.2f} | {row.corner_gain_w_q_u:.2f} | "
+            f"{row.corner_wins:.2f} |"
+        )
+    write_table(lines, args.out, append=False)
+
+
+if __name__ == "__main__":
+    main()
