@@ -9,12 +9,20 @@ the action gradients of ``Q_r`` (what Alg. 1 line 27's actor climbs) and of ``w 
 first gain outweighs the second loss, both online objectives drive the actor to saturated actions. Twin critics are
 read as SAC's actor reads them (the minimum).
 
+And how hard the offline actor followed those critics: per reference vector, from its MOSAIC training log (one row
+per block, means over the block's updates), the share of blocks in the ascent stage and there the total weight
+``|w_r| + |w_u|`` the step put on ``(grad G_r, grad G_u)`` next to the entropy bonus's weight one (the correction
+stage puts 1 on one of them). MGDA's weights are ``(beta_r, beta_u) + beta_psi dPsi/dJ`` (``ascent_weights``), and
+with the cosine ``dPsi/dJ = (v / |v| - Psi J / |J|) / |J|``, which vanishes as J aligns with v; rebuilt here from the
+block means, so approximate.
+
     python benchmarks/bench_action_gradient.py --results <benchmark results root> --data-dir ../shared/datasets \\
         --cell hopper-random --seeds 0 1 2 --out benchmarks/results/switch/action-gradient.md
 """
 
 import argparse
 import glob
+import json
 import os
 import shlex
 import sys
@@ -61,6 +69,31 @@ def action_pull(model: MOSAIC, observations: th.Tensor) -> dict[str, float]:
     }
 
 
+def ascent_weight_rows(pool_dir: str) -> list[dict[str, float | str]]:
+    """Per reference vector of a HiP3 pool's offline jobs: ascent share and median ``|w_r| + |w_u|`` in ascent."""
+    rows: list[dict[str, float | str]] = []
+    for job_dir in sorted(glob.glob(os.path.join(pool_dir, "offline", "ref*"))):
+        with open(os.path.join(job_dir, "job.json")) as file:
+            job = json.load(file)
+        log = pd.read_csv(os.path.join(job_dir, "logs", "progress.csv"))
+        vectors = [job["reference_vector"]] * job["n_global_blocks"]
+        vectors += [job["plus"]] * job["n_local_blocks"] + [job["minus"]] * job["n_local_blocks"]
+        totals = []
+        for (_, row), vector in zip(log.iterrows(), vectors):
+            if row["train/stage"] != 1.0:  # a block's mean: 1 only when every update was in the ascent stage
+                continue
+            v, j = np.asarray(vector, dtype=float), np.array([row["train/J_r"], row["train/J_u"]])
+            d_psi = (v / np.linalg.norm(v) - row["train/psi"] * j / np.linalg.norm(j)) / np.linalg.norm(j)
+            weights = np.array([row["train/beta_r"], row["train/beta_u"]]) + row["train/beta_psi"] * d_psi
+            totals.append(float(np.abs(weights).sum()))
+        rows.append({
+            "reference": os.path.basename(job_dir), "v1": float(job["reference_vector"][0]),
+            "ascent_share": len(totals) / len(vectors),
+            "ascent_weight": float(np.median(totals)) if totals else float("nan"),
+        })  # fmt: skip
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's pools")
@@ -77,12 +110,13 @@ def main() -> None:
     rng = np.random.default_rng(0)
     index = rng.choice(len(dataset.observations), size=args.states, replace=False)
     observations = th.as_tensor(dataset.observations[index], dtype=th.float32)
-    rows = []
+    rows, pool_dirs = [], []
     for seed in args.seeds:
         pattern = os.path.join(args.results, args.preset, "artifacts", args.cell, f"seed{seed}", "hip3-*", "pool.zip")
         paths = sorted(glob.glob(pattern))
         if not paths:
             raise FileNotFoundError(f"No HiP3 pool under {pattern}: run the benchmark's offline job first")
+        pool_dirs.append((seed, os.path.dirname(paths[0])))
         for entry in ParetoPool.load(paths[0]):
             model = entry.load_model("cpu", MOSAIC)
             assert isinstance(model, MOSAIC)
@@ -108,6 +142,18 @@ def main() -> None:
             f"{row.grad_w_q_u:.2f} | {row.cosine:.2f} | {row.corner_gain_q_r:.2f} | {row.corner_gain_w_q_u:.2f} | "
             f"{row.corner_wins:.2f} |"
         )
+    lines += [
+        "",
+        "The offline actor's weight on its critics (per reference vector's job; ascent weight: median over its "
+        "ascent-stage blocks of |w_r| + |w_u|, against the entropy bonus's 1):",
+        "",
+        "| seed | job | v1 | blocks in ascent | ascent weight |",
+        "|---|---|---|---|---|",
+    ]
+    for seed, pool_dir in pool_dirs:
+        for row in ascent_weight_rows(pool_dir):
+            weight = "-" if np.isnan(row["ascent_weight"]) else f"{row['ascent_weight']:.3f}"
+            lines.append(f"| {seed} | {row['reference']} | {row['v1']:.2f} | {row['ascent_share']:.2f} | {weight} |")
     write_table(lines, args.out, append=False)
 
 

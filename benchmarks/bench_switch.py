@@ -23,6 +23,9 @@ can do that, and the variants take them apart:
 - ``anchor<b>[@<n>]``: HiP3's ``anchor_coef=b`` (and ``anchor_steps=n``): after each update the trained arm's actor
   moves the fraction b of the way back to its pool policy.
 - ``lr<x>``: learning rate x for every online network (Table 6: 3e-4).
+- ``critic_pretrain<n>``: before the first real step, every arm's critics take n SAC updates on real transitions
+  alone (D_E: the top-K rollouts, which include the falls of the pool's other policies), the actor and temperature
+  held: the offline critics calibrated on real data before the actor climbs them.
 - ``topk_horizon<h>``: the top-K selection's real rollouts cut at h steps (mini: 100; ``bench_topk.py``).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
@@ -198,6 +201,32 @@ def _snapshot_adam(hip3: HiP3) -> Hook:
     return _keep_adam(hip3)
 
 
+def _critic_pretrain(updates: int) -> Hook:
+    """Every arm's critic trained ``updates`` SAC steps on real batches before the first step, actor and alpha held."""
+    done = False
+
+    def hook(learner: Any) -> None:
+        nonlocal done
+        if done:
+            return
+        done = True
+        buffer, active = learner.replay_buffer, learner.active_arm
+        real_ratio, buffer.real_ratio = buffer.real_ratio, 1.0
+        for k, arm in enumerate(learner.arms):
+            learner.select_arm(k)
+            held = (arm.policy.actor.optimizer, arm.ent_coef_optimizer)
+            for optimizer in held:
+                optimizer.step = lambda *args, **kwargs: None
+            learner.train(gradient_steps=updates, batch_size=learner.batch_size)
+            for optimizer in held:
+                del optimizer.step
+                optimizer.zero_grad()
+        buffer.real_ratio = real_ratio
+        learner.select_arm(active)
+
+    return hook
+
+
 def _variant(name: str) -> Callable[[HiP3], Hook]:
     """The change a variant makes to the HiP3 object before fine-tuning, returning its per-step hook."""
     if "+" in name:
@@ -221,6 +250,9 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         return setting("ent_coef", f"auto_{float(name[len('alpha') :]):g}")
     if name.startswith("real_ratio"):
         return setting("real_ratio", float(name[len("real_ratio") :]))
+    if name.startswith("critic_pretrain"):
+        updates = int(name[len("critic_pretrain") :])
+        return lambda hip3: _critic_pretrain(updates)
     if name.startswith("topk_horizon"):
         return setting("topk_horizon", int(name[len("topk_horizon") :]))
     if name.startswith("lr"):
@@ -249,7 +281,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "topk_horizon<h>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, <a>+<b>"
         )
     return variants[name]
 

@@ -123,6 +123,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
     "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
+    # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
+    "ascent": {"ascent=mgda": {}, "ascent=unit": {"mosaic_kwargs": "dict(ascent_scale='unit')"}},
     # mini's budget: 10,000 real steps, the decaying anchor released at half of it.
     "anchor": {
         "anchor=0": {"anchor_coef": 0.0},

@@ -266,6 +266,20 @@ def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
     assert hip3.topk_steps == 0 and CountingWrapper.steps == 120
 
 
+def test_online_top_k_is_ordered_best_first_by_its_rollouts(offline_hip3, monkeypatch):
+    # The bandit breaks its first ties toward the first arm: the top-K must come best first.
+    scores = iter([1.0, 3.0, 2.0, 0.0])
+    monkeypatch.setattr(offline_hip3, "_short_rollouts", lambda model, venv: (next(scores), []))
+    monkeypatch.setattr(offline_hip3, "n_online_policies", 3)
+    chosen, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
+    observations = as_offline_dataset(hopper_random_transitions(20, seed=1)).observations
+    expected = [offline_hip3.pool[i].load_model("cpu") for i in (1, 2, 0)]
+    for model, reference in zip(chosen, expected, strict=True):
+        np.testing.assert_array_equal(
+            model.predict(observations, deterministic=True)[0], reference.predict(observations, deterministic=True)[0]
+        )
+
+
 class TrainingStartProbe(BaseCallback):
     """Records what the online learner holds when its training starts (after the other callbacks' starts)."""
 

@@ -138,9 +138,37 @@ def test_ascent_step_is_the_gradient_of_the_weighted_objectives(ascent_gram):
 
 
 @pytest.mark.parametrize("ascent_gram", ["parameters", "actions"])
-def test_reference_vectors_give_policies_in_the_right_order(ascent_gram):
-    optimist = make_mosaic(reference_vector=(0.9, 0.1), ascent_gram=ascent_gram)
-    pessimist = make_mosaic(reference_vector=(0.1, 0.9), ascent_gram=ascent_gram)
+def test_unit_ascent_scale_is_mgdas_direction_at_the_correction_stages_strength(ascent_gram):
+    mgda = make_mosaic(reference_vector=(0.8, 0.2), constraint_threshold=-1.0, ascent_gram=ascent_gram)
+    unit = make_mosaic(reference_vector=(0.8, 0.2), constraint_threshold=-1.0, ascent_gram=ascent_gram, ascent_scale="unit")
+    mgda.learn(200)
+    unit.set_parameters(mgda.get_parameters())
+    unit.log_ent_coef = mgda.log_ent_coef
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (64, 1)), dtype=th.float32)
+    steps = {}
+    for name, model in (("mgda", mgda), ("unit", unit)):
+        th.manual_seed(1)
+        actions, log_prob = model.actor.action_log_prob(observations)
+        ent_coef = th.exp(model.log_ent_coef.detach())
+        (f_r, f_u), entropy, j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
+        _, psi_gradient = model._alignment_and_gradient(j_norm, th.as_tensor(model.reference_vector, dtype=th.float32))
+        steps[name] = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient)[1]
+    # The same direction in (grad G_r, grad G_u), rescaled so that |w_r| + |w_u| = 1 as in the correction stage.
+    np.testing.assert_allclose(steps["unit"], steps["mgda"] / np.abs(steps["mgda"]).sum(), rtol=1e-6)
+    assert np.abs(steps["unit"]).sum() == pytest.approx(1.0) and np.abs(steps["mgda"]).sum() < 1.0
+    unit.learn(100, reset_num_timesteps=False)
+    assert unit.logger.name_to_value["train/stage"] == 1.0
+    weights = [unit.logger.name_to_value[f"train/weight_{k}"] for k in "ru"]
+    # One gradient step per train call: the logged weights are the last step's.
+    assert abs(weights[0]) + abs(weights[1]) == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("ascent_gram", "ascent_scale"), [("parameters", "mgda"), ("actions", "mgda"), ("parameters", "unit")]
+)
+def test_reference_vectors_give_policies_in_the_right_order(ascent_gram, ascent_scale):
+    optimist = make_mosaic(reference_vector=(0.9, 0.1), ascent_gram=ascent_gram, ascent_scale=ascent_scale)
+    pessimist = make_mosaic(reference_vector=(0.1, 0.9), ascent_gram=ascent_gram, ascent_scale=ascent_scale)
     for model in (optimist, pessimist):
         model.learn(1000)
     state = np.zeros((1, 1), dtype=np.float32)
@@ -158,7 +186,8 @@ def test_reference_vectors_give_policies_in_the_right_order(ascent_gram):
 def test_logger_keys():
     model = make_mosaic()
     model.learn(200)
-    for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "J_r", "J_u", "critic_loss", "critic_u_loss", "ent_coef"):
+    keys = ("stage", "psi", "beta_r", "beta_u", "beta_psi", "weight_r", "weight_u", "J_r", "J_u", "critic_loss", "ent_coef")
+    for key in keys:
         assert np.isfinite(model.logger.name_to_value[f"train/{key}"]), key
 
 
@@ -243,6 +272,8 @@ def test_bad_arguments_and_missing_info_key():
         make_mosaic(horizon=0.5)
     with pytest.raises(ValueError, match="ascent_gram"):
         make_mosaic(ascent_gram="critics")
+    with pytest.raises(ValueError, match="ascent_scale"):
+        make_mosaic(ascent_scale="normalized")
     model = MOSAIC("MlpPolicy", NoUncertaintyEnv(), learning_starts=10, device="cpu")
     with pytest.raises(KeyError, match="'uncertainty'"):
         model.learn(20)

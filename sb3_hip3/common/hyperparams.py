@@ -140,6 +140,7 @@ MOSAIC_KEYS = (
     "similarity",
     "max_ent_coef",
     "ascent_gram",
+    "ascent_scale",
     "learning_rate",
     "buffer_size",
     "learning_starts",

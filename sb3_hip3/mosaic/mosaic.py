@@ -34,6 +34,8 @@ SCALE_REFRESH_ROWS = 10_000
 CORRECTION, ASCENT = 0, 1
 #: Where the ascent stage measures the objectives' gradients for MGDA's Gram matrix (see ``MOSAIC``'s ascent_gram).
 ASCENT_GRAMS = ("parameters", "actions")
+#: How large the ascent stage's step on the objectives is (see ``MOSAIC``'s ascent_scale).
+ASCENT_SCALES = ("mgda", "unit")
 
 #: ``cos(10 deg)``: the default target region is a cone of +-10 degrees around the reference vector.
 DEFAULT_CONSTRAINT_THRESHOLD = float(np.cos(np.deg2rad(10.0)))
@@ -137,6 +139,14 @@ class MOSAIC(SAC):
          ``sum_k w_k grad_a G_k`` and H together (the critics are not traversed again), about 3/5 of the exact
          stage's backward work. Its weights minimise an upper bound of the exact min-norm objective, so the step is
          a common ascent direction of (J_r, J_u, Psi) in action space, not always in parameter space.
+
+         MGDA's direction is no longer than the shortest of the three gradients, and grad Psi vanishes as J aligns
+         with v (``dPsi/dJ = (v / |v| - Psi J / |J|) / |J|`` for the cosine), so inside the cone the weight on
+         ``(grad G_r, grad G_u)``, ``|w_r| + |w_u|``, falls far below the correction stage's 1 while the entropy
+         bonus keeps weight one: measured 0.05-0.2 on the mini Hopper random pools
+         (``benchmarks/results/switch/action-gradient.md``), so the actor there follows its entropy more than its
+         critics. ``ascent_scale="unit"`` divides ``(w_r, w_u)`` by ``|w_r| + |w_u|``: MGDA's direction at the
+         correction stage's strength. The default ``"mgda"`` is Alg. 2 as written.
     5. Polyak update of both target pairs.
 
     **About psi.** Table 6 gives ``psi = -0.999``. On the paper's cosine scale, and with both normalized objectives
@@ -164,6 +174,8 @@ class MOSAIC(SAC):
         ``None``: unbounded, as SB3's SAC.
     :param ascent_gram: ``"parameters"`` (exact MGDA on the actor-parameter gradients, the paper's Eq. 5) or
         ``"actions"`` (MGDA-UB, cheaper; see step 4).
+    :param ascent_scale: ``"mgda"`` (the ascent step's weights as MGDA gives them, Alg. 2) or ``"unit"`` (the same
+        direction with ``|w_r| + |w_u| = 1``; see step 4). Logged: ``train/weight_r``, ``train/weight_u``.
     :param optimize_memory_usage: SAC's; only ``False`` (a clear error otherwise: the buffer needs every transition's
         own uncertainty).
     :param n_steps: SAC's n-step returns; only 1 (a clear error otherwise: Q_u's n-step target is not implemented).
@@ -188,6 +200,7 @@ class MOSAIC(SAC):
         similarity: str = "cosine",
         max_ent_coef: float | None = None,
         ascent_gram: str = "parameters",
+        ascent_scale: str = "mgda",
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -234,6 +247,8 @@ class MOSAIC(SAC):
             )
         if ascent_gram not in ASCENT_GRAMS:
             raise ValueError(f"ascent_gram must be one of {ASCENT_GRAMS}, got {ascent_gram!r}")
+        if ascent_scale not in ASCENT_SCALES:
+            raise ValueError(f"ascent_scale must be one of {ASCENT_SCALES}, got {ascent_scale!r}")
         for name, bounds in (("reward_bounds", reward_bounds), ("utility_bounds", utility_bounds)):
             if bounds is not None and not (len(bounds) == 2 and bounds[0] <= bounds[1]):
                 raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {bounds!r}")
@@ -285,6 +300,7 @@ class MOSAIC(SAC):
         self.similarity = similarity
         self.max_ent_coef = max_ent_coef
         self.ascent_gram = ascent_gram
+        self.ascent_scale = ascent_scale
         self.objective_scale: ObjectiveScale | None = None
         self._scale_refresh_rows = 0
         if _init_setup_model:
@@ -463,6 +479,7 @@ class MOSAIC(SAC):
             action_gradients = [th.autograd.grad(g, actions_pi, retain_graph=True)[0] for g in objectives]
             flat = th.stack([g.reshape(-1) for g in action_gradients]).double()
             beta, weights = ascent_weights((flat @ flat.T).cpu().numpy(), psi_gradient)
+            weights = self._scale_ascent(weights)
             combined = float(weights[0]) * action_gradients[0] + float(weights[1]) * action_gradients[1]
             # One pass through the actor for both terms: the weighted objectives enter through the actions only.
             grads = th.autograd.grad([actions_pi, entropy_bonus], parameters, grad_outputs=[combined, None], allow_unused=True)
@@ -470,7 +487,15 @@ class MOSAIC(SAC):
         gradients = self._actor_gradients([*objectives, entropy_bonus])
         flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients[:2]]).double()
         beta, weights = ascent_weights((flat @ flat.T).cpu().numpy(), psi_gradient)
+        weights = self._scale_ascent(weights)
         return beta, weights, gradients, [weights[0], weights[1], 1.0]
+
+    def _scale_ascent(self, weights: np.ndarray) -> np.ndarray:
+        """MGDA's weights on ``(grad G_r, grad G_u)`` as they are, or (``ascent_scale="unit"``) with unit L1 norm."""
+        total = float(np.abs(weights).sum())
+        if self.ascent_scale == "mgda" or total == 0.0:
+            return weights
+        return weights / total
 
     def _actor_step(self, gradients: list[list[th.Tensor]], weights: Sequence[float]) -> None:
         """Ascend ``sum_k weights_k gradients_k`` with the actor's optimizer."""
@@ -489,7 +514,9 @@ class MOSAIC(SAC):
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
         reference = th.as_tensor(self.reference_vector, dtype=th.float32, device=self.device)
-        logs: dict[str, list[float]] = {key: [] for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "J_r", "J_u")}
+        logs: dict[str, list[float]] = {
+            key: [] for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "weight_r", "weight_u", "J_r", "J_u")
+        }
         logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
         actor_objective: th.Tensor
 
@@ -537,7 +564,9 @@ class MOSAIC(SAC):
                 actor_objective = float(weights[0]) * g_r + float(weights[1]) * g_u + entropy_bonus
             actor_loss = -actor_objective
 
-            for key, value in zip(("stage", "psi", "beta_r", "beta_u", "beta_psi"), (stage, psi, *beta)):
+            for key, value in zip(
+                ("stage", "psi", "beta_r", "beta_u", "beta_psi", "weight_r", "weight_u"), (stage, psi, *beta, *weights)
+            ):
                 logs[key].append(float(value))
             logs["J_r"].append(float(objectives[0]))
             logs["J_u"].append(float(objectives[1]))
