@@ -7,7 +7,8 @@ the action gradients of ``Q_r`` (what Alg. 1 line 27's actor climbs) and of ``w 
 ``online_objective="tradeoff"`` keeps, ``w = MOSAIC.utility_weight()``), their cosine, and the change of ``Q_r`` and of
 ``w Q_u`` when the action moves to the corner the ``Q_r`` gradient points at (``a' = sign(grad_a Q_r)``): if the
 first gain outweighs the second loss, both online objectives drive the actor to saturated actions. Twin critics are
-read as SAC's actor reads them (the minimum).
+read as SAC's actor reads them (the minimum). Next to them, the offline model's own one-step u_hat (median over the
+states) at the policy's action and at that corner: whether the model knows the corner is less sure.
 
 And how hard the offline actor followed those critics: per reference vector, from its MOSAIC training log (one row
 per block, means over the block's updates), the share of blocks in the ascent stage and there the total weight
@@ -33,6 +34,7 @@ import torch as th
 from bench_critic_ascent import write_table
 
 from sb3_hip3.data import load_dataset
+from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 
@@ -44,8 +46,8 @@ def twin_min(critic: th.nn.Module, observations: th.Tensor, actions: th.Tensor) 
     return th.min(th.cat(critic(observations, actions), dim=1), dim=1)[0]
 
 
-def action_pull(model: MOSAIC, observations: th.Tensor) -> dict[str, float]:
-    """The gradient norms, cosine and corner changes of ``Q_r`` and ``w Q_u`` at the policy's mean action."""
+def action_pull(model: MOSAIC, observations: th.Tensor, ensemble: ProbabilisticEnsemble) -> dict[str, float]:
+    """The gradient norms, cosine and corner changes of ``Q_r`` and ``w Q_u`` at the policy's mean action, and u_hat."""
     policy, weight = model.policy, float(model.utility_weight())
     with th.no_grad():
         actions = policy.actor(observations, deterministic=True)
@@ -57,6 +59,7 @@ def action_pull(model: MOSAIC, observations: th.Tensor) -> dict[str, float]:
         gain_r = twin_min(policy.critic, observations, corner) - twin_min(policy.critic, observations, actions)
         gain_u = weight * (twin_min(policy.critic_u, observations, corner) - twin_min(policy.critic_u, observations, actions))
     cosine = th.nn.functional.cosine_similarity(grad_r, grad_u, dim=1)
+    u_hat = [th.exp(-ensemble.uncertainty_of(observations, a.detach()) / model.kappa).median() for a in (actions, corner)]
     return {
         "w": weight,
         "mean_abs_action": float(actions.detach().abs().mean()),
@@ -66,6 +69,8 @@ def action_pull(model: MOSAIC, observations: th.Tensor) -> dict[str, float]:
         "corner_gain_q_r": float(gain_r.mean()),
         "corner_gain_w_q_u": float(gain_u.mean()),
         "corner_wins": float(((gain_r + gain_u) > 0).float().mean()),
+        "u_hat_policy": float(u_hat[0]),
+        "u_hat_corner": float(u_hat[1]),
     }
 
 
@@ -117,11 +122,12 @@ def main() -> None:
         if not paths:
             raise FileNotFoundError(f"No HiP3 pool under {pattern}: run the benchmark's offline job first")
         pool_dirs.append((seed, os.path.dirname(paths[0])))
+        ensemble = ProbabilisticEnsemble.load(os.path.join(os.path.dirname(os.path.dirname(paths[0])), "ensemble.pt"), "cpu")
         for entry in ParetoPool.load(paths[0]):
             model = entry.load_model("cpu", MOSAIC)
             assert isinstance(model, MOSAIC)
             rows.append({"seed": seed, "policy": entry.name, "v1": float(entry.reference_vector[0]),
-                         **action_pull(model, observations)})  # fmt: skip
+                         **action_pull(model, observations, ensemble)})  # fmt: skip
     table = pd.DataFrame(rows)
     lines = [
         f"# The offline critics' pull on the action at the switch ({args.preset}, {args.cell}, seeds {args.seeds})",
@@ -133,14 +139,14 @@ def main() -> None:
         "`Q_r + w Q_u` is higher at the corner than at the policy's action):",
         "",
         "| seed | policy | v1 | w | mean abs action | grad Q_r | grad w Q_u | cosine | corner gain Q_r | corner gain w Q_u "
-        "| corner wins |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| corner wins | u_hat at the action | u_hat at the corner |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in table.itertuples():
         lines.append(
             f"| {row.seed} | {row.policy} | {row.v1:.2f} | {row.w:.2f} | {row.mean_abs_action:.2f} | {row.grad_q_r:.2f} | "
             f"{row.grad_w_q_u:.2f} | {row.cosine:.2f} | {row.corner_gain_q_r:.2f} | {row.corner_gain_w_q_u:.2f} | "
-            f"{row.corner_wins:.2f} |"
+            f"{row.corner_wins:.2f} | {row.u_hat_policy:.2f} | {row.u_hat_corner:.2f} |"
         )
     lines += [
         "",
