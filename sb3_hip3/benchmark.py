@@ -670,14 +670,16 @@ def _write_csv(layout: Layout, table: pd.DataFrame, name: str) -> None:
 
 
 def collect_pools(layout: Layout) -> pd.DataFrame:
-    """One row per pool policy of every finished HiP3 / LS-pool offline job, written to ``pools.csv``."""
+    """
+    One row per pool policy of every finished HiP3 / LS-pool offline job, written to ``pools.csv``; an ablation
+    variant's pool is labelled ``method[variant]``, as in ``switch.csv``.
+    """
     rows = []
     for result in _finished_results(layout, "offline"):
         job = result["job"]
+        method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
         for record in result["records"]:
-            rows.append(
-                {"method": job["method"], "env": job["env_id"], "dataset": job["dataset"], "seed": job["seed"], **record}
-            )
+            rows.append({"method": method, "env": job["env_id"], "dataset": job["dataset"], "seed": job["seed"], **record})
     pools = pd.DataFrame(rows, columns=["method", "env", "dataset", "seed", *POOL_COLUMNS])
     _write_csv(layout, pools, "pools.csv")
     return pools

@@ -12,6 +12,7 @@ from sb3_hip3.benchmark import (
     RUN_COLUMNS,
     Job,
     Layout,
+    collect_pools,
     collect_runs,
     default_variant,
     execute,
@@ -20,6 +21,7 @@ from sb3_hip3.benchmark import (
     main,
     method_settings,
     plan,
+    pool_summary,
     preset_settings,
     run_benchmark,
     settings_hash,
@@ -244,3 +246,19 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     standing = "\n".join(hip3_standing(summary_table(runs)))
     # sac has one seed: no spread to weigh the margin against, so the verdict is not called clear.
     assert "hip3 loses" in standing and "not a clear result" in standing and "± n/a (n=1)" in standing
+
+
+def test_an_ablations_pools_are_reported_per_variant(tmp_path):
+    layout = Layout(str(tmp_path), None, "smoke")
+    for variant, returns in (("ascent=mgda", (10.0, 30.0)), ("ascent=unit", (5.0, 7.0))):
+        overrides = () if variant == "ascent=mgda" else (("mosaic_kwargs", "dict(ascent_scale='unit')"),)
+        job = Job("offline", "hip3", "Hopper-v4", "random", 0, variant=variant, overrides=overrides)
+        records = [
+            {"policy": f"p{i}", "v1": v1, "J_r": v1, "real_return": r} for i, (v1, r) in enumerate(zip((0.2, 0.8), returns))
+        ]
+        os.makedirs(layout.job_dir(job))
+        with open(os.path.join(layout.job_dir(job), "done.json"), "w") as file:
+            json.dump({"job": dataclasses.asdict(job), "settings_hash": settings_hash(job, "smoke"), "records": records}, file)
+    summary = pool_summary(collect_pools(layout)).set_index("method")
+    # Two pools of two policies each, not one pool of four.
+    assert summary.loc["hip3[ascent=mgda]", "real return max"] == 30.0 and summary.loc["hip3[ascent=unit]", "policies"] == 2
