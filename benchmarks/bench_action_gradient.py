@@ -8,7 +8,8 @@ the action gradients of ``Q_r`` (what Alg. 1 line 27's actor climbs) and of ``w 
 ``w Q_u`` when the action moves to the corner the ``Q_r`` gradient points at (``a' = sign(grad_a Q_r)``): if the
 first gain outweighs the second loss, both online objectives drive the actor to saturated actions. Twin critics are
 read as SAC's actor reads them (the minimum). Next to them, the offline model's own one-step u_hat (median over the
-states) at the policy's action and at that corner: whether the model knows the corner is less sure.
+states) at the policy's action and at that corner: whether the model knows the corner is less sure; and where
+``w Q_u`` does fall at the corner, the median multiple of w that would make the corner lose (``gain Q_r / -gain w Q_u``).
 
 And how hard the offline actor followed those critics: per reference vector, from its MOSAIC training log (one row
 per block, means over the block's updates), the share of blocks in the ascent stage and there the total weight
@@ -59,6 +60,8 @@ def action_pull(model: MOSAIC, observations: th.Tensor, ensemble: ProbabilisticE
         gain_r = twin_min(policy.critic, observations, corner) - twin_min(policy.critic, observations, actions)
         gain_u = weight * (twin_min(policy.critic_u, observations, corner) - twin_min(policy.critic_u, observations, actions))
     cosine = th.nn.functional.cosine_similarity(grad_r, grad_u, dim=1)
+    falls = gain_u < 0
+    multiple = (gain_r[falls] / -gain_u[falls]).median() if bool(falls.any()) else th.tensor(float("nan"))
     u_hat = [th.exp(-ensemble.uncertainty_of(observations, a.detach()) / model.kappa).median() for a in (actions, corner)]
     return {
         "w": weight,
@@ -69,6 +72,8 @@ def action_pull(model: MOSAIC, observations: th.Tensor, ensemble: ProbabilisticE
         "corner_gain_q_r": float(gain_r.mean()),
         "corner_gain_w_q_u": float(gain_u.mean()),
         "corner_wins": float(((gain_r + gain_u) > 0).float().mean()),
+        "u_falls": float(falls.float().mean()),
+        "w_multiple": float(multiple),
         "u_hat_policy": float(u_hat[0]),
         "u_hat_corner": float(u_hat[1]),
     }
@@ -139,14 +144,15 @@ def main() -> None:
         "`Q_r + w Q_u` is higher at the corner than at the policy's action):",
         "",
         "| seed | policy | v1 | w | mean abs action | grad Q_r | grad w Q_u | cosine | corner gain Q_r | corner gain w Q_u "
-        "| corner wins | u_hat at the action | u_hat at the corner |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| corner wins | u_hat at the action | u_hat at the corner | states where w Q_u falls | w multiple to hold |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in table.itertuples():
         lines.append(
             f"| {row.seed} | {row.policy} | {row.v1:.2f} | {row.w:.2f} | {row.mean_abs_action:.2f} | {row.grad_q_r:.2f} | "
             f"{row.grad_w_q_u:.2f} | {row.cosine:.2f} | {row.corner_gain_q_r:.2f} | {row.corner_gain_w_q_u:.2f} | "
-            f"{row.corner_wins:.2f} | {row.u_hat_policy:.2f} | {row.u_hat_corner:.2f} |"
+            f"{row.corner_wins:.2f} | {row.u_hat_policy:.2f} | {row.u_hat_corner:.2f} | {row.u_falls:.2f} | "
+            f"{row.w_multiple:.1f} |"
         )
     lines += [
         "",
