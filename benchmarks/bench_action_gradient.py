@@ -33,13 +33,12 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
+from bench_topk import ENV_IDS, hip3_pool_path
 
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
-
-ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 
 
 def twin_min(critic: th.nn.Module, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -122,13 +121,10 @@ def main() -> None:
     observations = th.as_tensor(dataset.observations[index], dtype=th.float32)
     rows, pool_dirs = [], []
     for seed in args.seeds:
-        pattern = os.path.join(args.results, args.preset, "artifacts", args.cell, f"seed{seed}", "hip3-*", "pool.zip")
-        paths = sorted(glob.glob(pattern))
-        if not paths:
-            raise FileNotFoundError(f"No HiP3 pool under {pattern}: run the benchmark's offline job first")
-        pool_dirs.append((seed, os.path.dirname(paths[0])))
-        ensemble = ProbabilisticEnsemble.load(os.path.join(os.path.dirname(os.path.dirname(paths[0])), "ensemble.pt"), "cpu")
-        for entry in ParetoPool.load(paths[0]):
+        pool_path = hip3_pool_path(args.results, args.preset, args.cell, seed)
+        pool_dirs.append((seed, os.path.dirname(pool_path)))
+        ensemble = ProbabilisticEnsemble.load(os.path.join(os.path.dirname(os.path.dirname(pool_path)), "ensemble.pt"), "cpu")
+        for entry in ParetoPool.load(pool_path):
             model = entry.load_model("cpu", MOSAIC)
             assert isinstance(model, MOSAIC)
             rows.append({"seed": seed, "policy": entry.name, "v1": float(entry.reference_vector[0]),

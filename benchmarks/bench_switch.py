@@ -54,6 +54,7 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
+from bench_topk import ENV_IDS
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
@@ -298,7 +299,7 @@ def run(
     episodes: int,
 ) -> list[dict[str, Any]]:
     family, kind = cell.split("-", 1)
-    env_id = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}[family]
+    env_id = ENV_IDS[family]
     layout = Layout(os.path.join(results, preset), data_dir, preset)
     job = Job("online", "hip3", env_id, kind, seed, task)
     hip3 = _hip3(job, layout, preset)

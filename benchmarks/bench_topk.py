@@ -26,6 +26,7 @@ import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 
+from sb3_hip3.benchmark import Layout
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -34,6 +35,16 @@ from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+
+
+def hip3_pool_path(results: str, preset: str, cell: str, seed: int) -> str:
+    """The ``pool.zip`` of a benchmark's HiP3 offline job for ``cell`` (``<family>-<kind>``) and ``seed``."""
+    family, kind = cell.split("-", 1)
+    artifacts = Layout(os.path.join(results, preset), None, preset).artifacts(ENV_IDS[family], kind, seed)
+    paths = sorted(glob.glob(os.path.join(artifacts, "hip3-*", "pool.zip")))
+    if not paths:
+        raise FileNotFoundError(f"No HiP3 pool under {artifacts}: run the benchmark's offline job first")
+    return paths[0]
 
 
 def episode_rewards(model: MOSAIC, env: gym.Env, seed: int) -> np.ndarray:
@@ -99,13 +110,10 @@ def main() -> None:
     env_id = ENV_IDS[family]
     rows = []
     for seed in args.seeds:
-        pattern = os.path.join(args.results, args.preset, "artifacts", args.cell, f"seed{seed}", "hip3-*", "pool.zip")
-        paths = sorted(glob.glob(pattern))
-        if not paths:
-            raise FileNotFoundError(f"No HiP3 pool under {pattern}: run the benchmark's offline job first")
+        pool_path = hip3_pool_path(args.results, args.preset, args.cell, seed)
         for task in args.tasks:
             task_env = env_id if task == "same" else novel_env_id(env_id)
-            policies = pool_episodes(paths[0], task_env, args.episodes, evaluation_seed(seed) or 0)
+            policies = pool_episodes(pool_path, task_env, args.episodes, evaluation_seed(seed) or 0)
             for row in rank_by_horizon(policies, args.horizons, args.k, env_id):
                 rows.append({"seed": seed, "task": task, **row})
                 print(rows[-1], flush=True)
