@@ -26,6 +26,8 @@ can do that, and the variants take them apart:
 - ``critic_pretrain<n>``: before the first real step, every arm's critics take n SAC updates on real transitions
   alone (D_E: the top-K rollouts, which include the falls of the pool's other policies), the actor and temperature
   held: the offline critics calibrated on real data before the actor climbs them.
+- ``brake<c>``: HiP3's ``uncertainty_brake=c``: every arm's actor climbs ``Q + c u_hat`` of the online model (u_hat
+  one step, through the model; the critic unchanged).
 - ``topk_horizon<h>``: the top-K selection's real rollouts cut at h steps (mini: 100; ``bench_topk.py``).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
@@ -228,6 +230,16 @@ def _critic_pretrain(updates: int) -> Hook:
     return hook
 
 
+#: Variants that set one HiP3 attribute from the number after their prefix: prefix -> (attribute, parser).
+NUMERIC_VARIANTS: dict[str, tuple[str, Callable[[str], Any]]] = {
+    "alpha": ("ent_coef", lambda text: f"auto_{float(text):g}"),
+    "real_ratio": ("real_ratio", float),
+    "topk_horizon": ("topk_horizon", int),
+    "brake": ("uncertainty_brake", float),
+    "lr": ("learning_rate", float),
+}
+
+
 def _variant(name: str) -> Callable[[HiP3], Hook]:
     """The change a variant makes to the HiP3 object before fine-tuning, returning its per-step hook."""
     if "+" in name:
@@ -247,17 +259,12 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     def setting(key: str, value: Any) -> Callable[[HiP3], Hook]:
         return lambda hip3: setattr(hip3, key, value)
 
-    if name.startswith("alpha"):
-        return setting("ent_coef", f"auto_{float(name[len('alpha') :]):g}")
-    if name.startswith("real_ratio"):
-        return setting("real_ratio", float(name[len("real_ratio") :]))
+    for prefix, (key, parse) in NUMERIC_VARIANTS.items():
+        if name.startswith(prefix):
+            return setting(key, parse(name[len(prefix) :]))
     if name.startswith("critic_pretrain"):
         updates = int(name[len("critic_pretrain") :])
         return lambda hip3: _critic_pretrain(updates)
-    if name.startswith("topk_horizon"):
-        return setting("topk_horizon", int(name[len("topk_horizon") :]))
-    if name.startswith("lr"):
-        return setting("learning_rate", float(name[len("lr") :]))
     if name.startswith("anchor"):
         coef, _, steps = name[len("anchor") :].partition("@")
 
@@ -282,7 +289,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "critic_pretrain<n>, topk_horizon<h>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, brake<c>, <a>+<b>"
         )
     return variants[name]
 

@@ -23,6 +23,8 @@ paper: &paper
   # Not in Table 6: what each arm's online SAC maximizes. 'reward' is Alg. 1 line 27; 'tradeoff' keeps the arm's
   # reference-vector trade-off online (r + w u_hat, critic Q_r + w Q_u). Measured: benchmarks/results/switch.
   online_objective: 'reward'
+  # Not in the paper: c in "each arm's online actor climbs Q + c u_hat" (u_hat of the online model); 0: Alg. 1.
+  uncertainty_brake: 0.0
   # Not in the paper: after each online update the trained arm's actor moves anchor_coef of the way back to its pool
   # policy, the fraction falling to 0 over anchor_steps real steps (null: constant). 0: Alg. 1.
   anchor_coef: 0.0

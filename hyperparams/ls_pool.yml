@@ -19,6 +19,7 @@ paper: &paper
   ent_coef: 'auto'
   max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   online_objective: 'reward'      # its SAC arms have no Q_u critic: SAC on the reward either way
+  uncertainty_brake: 0.0          # hip3.yml's
   anchor_coef: 0.0                # hip3.yml's
   anchor_steps: null
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"

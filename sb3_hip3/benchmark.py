@@ -151,6 +151,7 @@ ONLINE_ONLY_KEYS = frozenset(
         "gradient_steps",
         "ent_coef",
         "online_objective",
+        "uncertainty_brake",
         "anchor_coef",
         "anchor_steps",
         "eval_freq",
@@ -160,7 +161,12 @@ ONLINE_ONLY_KEYS = frozenset(
 #: Opt-in HiP3 settings at the value that leaves Algorithm 1 as it was before the option existed. A job's settings leave
 #: them out, so adding such an option keeps the results made without it (the code path is the same; a change of that
 #: path bumps the method's revision instead).
-NEUTRAL_SETTINGS: dict[str, Any] = {"online_objective": "reward", "anchor_coef": 0.0, "anchor_steps": None}
+NEUTRAL_SETTINGS: dict[str, Any] = {
+    "online_objective": "reward",
+    "uncertainty_brake": 0.0,
+    "anchor_coef": 0.0,
+    "anchor_steps": None,
+}
 
 
 @dataclass(frozen=True)

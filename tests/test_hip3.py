@@ -16,7 +16,7 @@ from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
-from sb3_hip3.hip3.finetune import HierarchicalSAC
+from sb3_hip3.hip3.finetune import HierarchicalSAC, UncertaintyBrake
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -466,6 +466,57 @@ def test_reward_objective_is_plain_sac_on_the_reward(offline_hip3):
     probe = CriticProbe()
     offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
     assert probe.start["critic_is_policys"] and probe.start["bonus"] is None
+
+
+class BrakeProbe(BaseCallback):
+    """At the switch: the active arm's critic as SAC's critic loss and actor loss read it, on a fixed batch."""
+
+    def _on_training_start(self) -> None:
+        learner = self.model
+        self.batch = learner.replay_buffer._sample_mixed(64, None)
+        obs, actions = self.batch.observations, self.batch.actions
+        arm = learner.arms[learner.active_arm]
+        with torch.no_grad():
+            self.plain = [q.clone() for q in arm.policy.critic(obs, actions)]
+            self.regression = [q.clone() for q in learner.critic(obs, actions)]
+        self.actor_view = [q.detach().clone() for q in learner.critic(obs, actions.clone().requires_grad_(True))]
+        self.target_is_policys = learner.critic_target is arm.policy.critic_target
+        self.same_parameters = all(a is b for a, b in zip(learner.critic.parameters(), arm.policy.critic.parameters()))
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_the_uncertainty_brake_adds_c_u_hat_to_the_actors_critic_only(offline_hip3):
+    probe, coef = BrakeProbe(), 7.0
+    offline_hip3.uncertainty_brake = coef
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    finally:
+        offline_hip3.uncertainty_brake = 0.0
+    # The critic's regression and target see the plain critic (the same parameters, so Polyak pairs them) ...
+    for q, plain in zip(probe.regression, probe.plain):
+        torch.testing.assert_close(q, plain)
+    assert probe.target_is_policys and probe.same_parameters
+    # ... the actor's reparametrized actions see Q + c u_hat of the online model (at the switch: the offline one).
+    obs, actions = probe.batch.observations, probe.batch.actions
+    model = offline_hip3.arm_models[0]
+    u = offline_hip3.ensemble.predict(obs.numpy(), model.policy.unscale_action(actions.numpy()), deterministic=True)[2]
+    expected = coef * np.exp(-u / offline_hip3.kappa_value)
+    for q, plain in zip(probe.actor_view, probe.plain):
+        np.testing.assert_allclose((q - plain).numpy()[:, 0], expected, rtol=1e-4, atol=1e-5)
+
+
+def test_the_uncertainty_brake_pushes_the_action_toward_higher_u_hat():
+    critic = torch.nn.Module()
+    critic.forward = lambda obs, actions: (actions.sum(dim=1, keepdim=True),) * 2  # the critic pulls every action up
+    brake = UncertaintyBrake(critic, lambda obs, actions: torch.exp(-(actions**2).sum(dim=1, keepdim=True)), coef=10.0)
+    actions = torch.full((4, 2), 0.5, requires_grad=True)
+    torch.min(torch.cat(brake(torch.zeros(4, 3), actions), dim=1), dim=1)[0].sum().backward()
+    # d/da (a + 10 exp(-|a|^2)) at a = (0.5, 0.5): 1 - 20 * 0.5 * exp(-0.5) < 0: the brake outweighs the pull.
+    np.testing.assert_allclose(actions.grad.numpy(), 1 - 10.0 * np.exp(-0.5), rtol=1e-5)
+    with pytest.raises(ValueError, match="uncertainty_brake"):
+        HiP3("Hopper-v4", uncertainty_brake=-1.0)
 
 
 def test_online_objective_must_be_known():

@@ -104,6 +104,7 @@ HIP3_KEYS = (
     "ent_coef",
     "max_ent_coef",
     "online_objective",
+    "uncertainty_brake",
     "anchor_coef",
     "anchor_steps",
     "ensemble_kwargs",

@@ -441,19 +441,22 @@ class ProbabilisticEnsemble:
             return outputs[0][0], outputs[1][0], outputs[2][0]
         return outputs  # type: ignore[return-value]
 
-    @th.no_grad()
-    def uncertainty_of(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    def uncertainty_of(self, obs: th.Tensor, actions: th.Tensor, differentiable: bool = False) -> th.Tensor:
         """
         The epistemic uncertainty u of a batch of transitions, as :meth:`predict` measures it, without sampling.
 
         :param obs: observations, tensor (n, obs_dim).
         :param actions: env-unit actions, tensor (n, action_dim).
+        :param differentiable: keep the graph, so that u can be differentiated with respect to ``actions`` (an actor
+            that avoids what the model is unsure of); the model's own parameters get gradients too, which nothing
+            steps.
         :return: u, tensor (n,) on the ensemble's device.
         """
-        obs, actions = obs.to(self.device, th.float32), actions.to(self.device, th.float32)
-        step = self.predict_batch_size
-        chunks = (self._elite_outputs(obs[i : i + step], actions[i : i + step]) for i in range(0, obs.shape[0], step))
-        return th.cat([self._uncertainty(mean, std) for mean, std in chunks])
+        with th.set_grad_enabled(differentiable and th.is_grad_enabled()):
+            obs, actions = obs.to(self.device, th.float32), actions.to(self.device, th.float32)
+            step = self.predict_batch_size
+            chunks = (self._elite_outputs(obs[i : i + step], actions[i : i + step]) for i in range(0, obs.shape[0], step))
+            return th.cat([self._uncertainty(mean, std) for mean, std in chunks])
 
     def _elite_outputs(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """The elites' means and stds of the (normalized-input) model outputs, each (n_elites, n, obs_dim + 1)."""

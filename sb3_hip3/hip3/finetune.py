@@ -54,6 +54,44 @@ class TradeoffCritic(nn.Module):
         return tuple(q_r + self.utility_weight * q_u for q_r, q_u in pairs)
 
 
+class UncertaintyBrake(nn.Module):
+    """
+    A critic as SAC's actor sees it when the online actor avoids what the world model is unsure of: each twin's
+    ``Q(s, a) + c u_hat(s, a)`` at the actor's own actions, plain ``Q(s, a)`` everywhere else.
+
+    ``SAC.train`` calls its critic on the replay actions (the critic's regression), on the next actions under
+    ``no_grad`` (the target, through ``critic_target``) and on the actor's reparametrized actions, the only call whose
+    actions carry a gradient: that call alone gets the term, so the critic still learns the plain return and only the
+    actor's objective changes. u_hat is the current (online, retrained) model's one-step confidence, so the brake
+    fades wherever real data teach the model; the offline critics cannot give that brake, measured to rank the
+    saturated corners above the pool policies' actions (``benchmarks/results/switch/action-gradient.md``).
+
+    :param critic: the twin critic SAC trains (SB3 ``ContinuousCritic`` or :class:`TradeoffCritic`); its parameters
+        are this module's, in the same order, so a Polyak update against the unwrapped target still pairs them.
+    :param utility_fn: u_hat of the current model, differentiable in the actions.
+    :param coef: c, return units per unit of u_hat.
+    """
+
+    def __init__(self, critic: nn.Module, utility_fn: UtilityFn, coef: float) -> None:
+        super().__init__()
+        self.critic = critic
+        self.utility_fn = utility_fn
+        self.coef = coef
+
+    @property
+    def optimizer(self) -> th.optim.Optimizer:
+        """The wrapped critic's optimizer (``SAC.train`` steps ``self.critic.optimizer``)."""
+        return cast(th.optim.Optimizer, self.critic.optimizer)
+
+    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """Each twin's value, shape (batch, 1) each; with ``c u_hat`` added where ``actions`` carry a gradient."""
+        values = tuple(self.critic(observations, actions))
+        if not actions.requires_grad:
+            return values
+        brake = self.coef * self.utility_fn(observations, actions)
+        return tuple(value + brake for value in values)
+
+
 @dataclass
 class Arm:
     """
@@ -93,10 +131,13 @@ class HierarchicalSAC(SAC):
         its reward-range units back to reward units.
     :param max_ent_coef: upper bound on every arm's temperature (Table 6: 1.0), the initial one included; ``None``:
         unbounded.
-    :param utility_fn: u_hat(s, a) of the current world model. When given, every arm that has a ``Q_u`` critic (a
-        MOSAIC policy) keeps its offline trade-off online: SAC trains ``Q_r + w Q_u`` on the reward ``r + w u_hat``,
-        w its :meth:`~sb3_hip3.mosaic.MOSAIC.utility_weight`. ``None``: every arm is plain SAC on the reward (Alg. 1
-        line 27 as written).
+    :param utility_fn: u_hat(s, a) of the current world model, differentiable in the actions; needed by
+        ``tradeoff`` and ``uncertainty_brake``.
+    :param tradeoff: every arm that has a ``Q_u`` critic (a MOSAIC policy) keeps its offline trade-off online: SAC
+        trains ``Q_r + w Q_u`` on the reward ``r + w u_hat``, w its :meth:`~sb3_hip3.mosaic.MOSAIC.utility_weight`.
+        ``False`` (default): every arm is plain SAC on the reward (Alg. 1 line 27 as written).
+    :param uncertainty_brake: c >= 0: every arm's actor climbs ``Q + c u_hat`` (:class:`UncertaintyBrake`), the
+        critic unchanged; 0 (default, Alg. 1): no brake.
     :param anchor_coef: b_0: after each update, the trained arm's actor weights move the fraction b_t of the way back
         to their values at the switch (``theta <- theta + b_t (theta_0 - theta)``, weight decay toward the pool
         policy); 0 (default, Alg. 1): no anchor.
@@ -115,10 +156,16 @@ class HierarchicalSAC(SAC):
         ent_coef_init: float | None = None,
         max_ent_coef: float | None = None,
         utility_fn: UtilityFn | None = None,
+        tradeoff: bool = False,
+        uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         anchor_steps: int | None = None,
         **kwargs: Any,
     ) -> None:
+        if uncertainty_brake < 0.0:
+            raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
+        if (tradeoff or uncertainty_brake > 0.0) and utility_fn is None:
+            raise ValueError("tradeoff and uncertainty_brake read u_hat: they need a utility_fn")
         if not 0.0 <= anchor_coef <= 1.0:
             raise ValueError(f"anchor_coef is a fraction of the way back to the switch, in [0, 1]: got {anchor_coef}")
         if anchor_steps is not None and anchor_steps <= 0:
@@ -132,10 +179,11 @@ class HierarchicalSAC(SAC):
         super().__init__(type(first.policy), env, train_freq=1, learning_starts=0, **kwargs)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
-        if utility_fn is not None and not isinstance(self.replay_buffer, MixedReplayBuffer):
-            raise ValueError("utility_fn adds u_hat to the sampled rewards: it needs replay_buffer_class=MixedReplayBuffer")
+        if tradeoff and not isinstance(self.replay_buffer, MixedReplayBuffer):
+            raise ValueError("tradeoff adds w u_hat to the sampled rewards: it needs replay_buffer_class=MixedReplayBuffer")
         self.max_ent_coef = max_ent_coef
         self.utility_fn = utility_fn
+        self.tradeoff, self.uncertainty_brake = tradeoff, uncertainty_brake
         self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
         self.bandit = bandit
         self.dyna = dyna
@@ -210,14 +258,16 @@ class HierarchicalSAC(SAC):
         if self.max_ent_coef is not None:
             cap_entropy_coefficient(optimizer, log_ent_coef, self.max_ent_coef)
         offline_actor = [p.detach().clone() for p in policy.actor.parameters()] if self.anchor_coef > 0 else None
-        if self.utility_fn is None or not hasattr(policy, "critic_u"):
+        if not self.tradeoff or not hasattr(policy, "critic_u"):
             return Arm(policy, log_ent_coef, optimizer, offline_actor=offline_actor)
         weight = float(model.utility_weight())
         critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
         critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
         critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
         utility_fn = self.utility_fn
+        assert utility_fn is not None
 
+        @th.no_grad()
         def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
             return weight * utility_fn(observations, actions)
 
@@ -247,6 +297,9 @@ class HierarchicalSAC(SAC):
             # SAC.train reads self.critic / critic_target: the trade-off view of the active arm's two critics.
             self.critic = arms[self.active_arm].critic  # type: ignore[assignment]
             self.critic_target = arms[self.active_arm].critic_target  # type: ignore[assignment]
+        if arms and self.uncertainty_brake > 0.0:
+            assert self.utility_fn is not None
+            self.critic = UncertaintyBrake(self.critic, self.utility_fn, self.uncertainty_brake)  # type: ignore[assignment]
 
     def select_arm(self, arm: int) -> None:
         """Make arm ``arm`` the policy that acts at the next step and that the next ``train`` updates."""

@@ -106,6 +106,13 @@ class HiP3:
         critics; u_hat is the online model's, so the pessimism fades where the model is retrained on real data. An
         option, not the default, until the benchmark's ``online`` ablation decides it over seeds
         (``benchmarks/results/switch``: on one pool, the first updates lose the pool policies either way).
+    :param uncertainty_brake: c >= 0: each arm's online actor climbs ``Q + c u_hat(s, a)``, u_hat of the online
+        (retrained) model, its critic unchanged (:class:`~sb3_hip3.hip3.finetune.UncertaintyBrake`); c in return
+        units per unit of u_hat. 0 (Alg. 1): none. Not in the paper: at the switch both offline critics rank the
+        saturated corners of the action box above the pool policies' actions, where the model's one-step u_hat is
+        about half as high (``benchmarks/results/switch/action-gradient.md``). Measured at c = 10 and 50
+        (``bench_switch.py`` variants ``brake<c>``): the actions stay smaller and the pool policies still fall
+        within 25 steps, so an option, not the default.
     :param anchor_coef: after each online update the trained arm's actor weights move this fraction of the way back
         to the pool policy's (decaying to 0 over ``anchor_steps`` real steps; ``None``: constant); 0 (Alg. 1): none.
         Not in the paper: it holds a pool policy through SAC's first steps, which otherwise lose it
@@ -159,6 +166,7 @@ class HiP3:
         ent_coef: str = "auto",
         max_ent_coef: float | None = 1.0,
         online_objective: str = "reward",
+        uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         anchor_steps: int | None = None,
         eval_freq: int = 1000,
@@ -185,6 +193,8 @@ class HiP3:
             raise ValueError(f"anchor_coef is a fraction of the way back to the pool policy, in [0, 1]: got {anchor_coef}")
         if anchor_steps is not None and anchor_steps <= 0:
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
+        if uncertainty_brake < 0:
+            raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -214,6 +224,7 @@ class HiP3:
         self.offline_tau = tau if offline_tau is None else offline_tau
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.online_objective = online_objective
+        self.uncertainty_brake = uncertainty_brake
         self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -537,7 +548,8 @@ class HiP3:
             initial_rollout_states=INITIAL_ROLLOUT_STATES,
             seed=self.seed,
         )
-        utility_fn = self._utility_fn(online_ensemble) if self.online_objective == "tradeoff" else None
+        reads_u_hat = self.online_objective == "tradeoff" or self.uncertainty_brake > 0
+        utility_fn = self._utility_fn(online_ensemble) if reads_u_hat else None
         learner = self._make_learner(venv, dyna, total_timesteps, log_dir or os.path.join(self.run_dir, "online"), utility_fn)
         # The selection's real steps were paid for from the budget: they are D_E's first transitions.
         assert learner.replay_buffer is not None
@@ -638,7 +650,7 @@ class HiP3:
         return float(np.mean(returns)), transitions
 
     def _utility_fn(self, ensemble: ProbabilisticEnsemble) -> UtilityFn:
-        """u_hat = exp(-u / kappa) of ``ensemble`` (retrained online in place) on policy-scaled actions."""
+        """u_hat = exp(-u / kappa) of ``ensemble`` (retrained online in place) on policy-scaled actions, differentiable."""
         assert self.kappa_value is not None
         kappa = self.kappa_value
         low = th.as_tensor(self.action_space.low, dtype=th.float32)
@@ -646,7 +658,7 @@ class HiP3:
 
         def utility(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
             env_actions = low.to(actions.device) + 0.5 * (actions + 1.0) * span.to(actions.device)
-            u = ensemble.uncertainty_of(observations, env_actions).to(observations.device)
+            u = ensemble.uncertainty_of(observations, env_actions, differentiable=True).to(observations.device)
             return th.exp(-u / kappa).unsqueeze(1)
 
         return utility
@@ -663,6 +675,8 @@ class HiP3:
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             max_ent_coef=self.max_ent_coef,
             utility_fn=utility_fn,
+            tradeoff=self.online_objective == "tradeoff",
+            uncertainty_brake=self.uncertainty_brake,
             anchor_coef=self.anchor_coef,
             anchor_steps=self.anchor_steps,
             learning_rate=self.learning_rate,
