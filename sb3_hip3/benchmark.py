@@ -532,14 +532,18 @@ def plan(
     methods: Sequence[str],
     ablation: str | None,
     layout: Layout,
+    variant_names: Sequence[str] | None = None,
 ) -> list[list[Job]]:
     """
     The jobs in dependency stages: datasets, ensembles, offline stages, online runs, and last the copies (the jobs of
     :data:`DATASET_FREE_METHODS` whose twin in an earlier cell runs in the online stage). Each stage is parallel.
+
+    :param variant_names: the ablation's variants to run (default: all of them).
     """
     variants: list[tuple[str, str, dict[str, Any]]] = [(method, "", {}) for method in methods]
     if ablation is not None:
-        variants = [("hip3", name, overrides) for name, overrides in ABLATIONS[ablation].items()]
+        chosen = ablation_variants(ablation, variant_names)
+        variants = [("hip3", name, overrides) for name, overrides in chosen.items()]
     datasets, ensembles, offline, online, copies = [], [], [], [], []
     computed: set[tuple[Any, ...]] = set()
     needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)
@@ -570,7 +574,20 @@ def plan(
     return [stage for stage in (datasets, ensembles, offline, online, copies) if stage]
 
 
-def check_ablation(ablation: str, cells: Sequence[tuple[str, str]], preset: str) -> None:
+def ablation_variants(ablation: str, names: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """The variants of ``ablation`` named in ``names`` (all of them for ``None``), in the ablation's order."""
+    variants = ABLATIONS[ablation]
+    if names is None:
+        return dict(variants)
+    unknown = sorted(set(names) - set(variants))
+    if unknown:
+        raise ValueError(f"Ablation {ablation!r} has no variant {unknown}: its variants are {list(variants)}")
+    return {name: overrides for name, overrides in variants.items() if name in names}
+
+
+def check_ablation(
+    ablation: str, cells: Sequence[tuple[str, str]], preset: str, variant_names: Sequence[str] | None = None
+) -> None:
     """
     Build every variant's HiP3 for each env of ``cells`` (cheap: no training), so a variant the preset cannot run
     (K = 10 from a 4-policy `smoke` pool, say) is refused before any job starts, not after the offline stage.
@@ -579,7 +596,7 @@ def check_ablation(ablation: str, cells: Sequence[tuple[str, str]], preset: str)
     # A run_dir of its own, or every HiP3 built here would leave an empty temporary folder behind.
     with tempfile.TemporaryDirectory(prefix="hip3-check-") as run_dir:
         for env_id in sorted({env_id for env_id, _ in cells}):
-            for name, overrides in ABLATIONS[ablation].items():
+            for name, overrides in ablation_variants(ablation, variant_names).items():
                 settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
                 settings.pop("n_timesteps")
                 try:
@@ -602,11 +619,13 @@ def run_benchmark(
     jobs: int = 2,
     progress_bar: bool = True,
     command: str | None = None,
+    variants: Sequence[str] | None = None,
 ) -> pd.DataFrame:
     """
     Run (or resume) the benchmark and write ``runs.csv``, ``REPORT.md`` and the curves under ``<out_dir>/<preset>``.
 
     :param command: the command line to quote in the report.
+    :param variants: with ``ablation``, the variants to run (default: all); the report covers every finished one.
     :return: the runs table (one row per evaluation of every finished online job).
     """
     unknown = set(methods) - set(METHODS)
@@ -614,14 +633,16 @@ def run_benchmark(
         raise ValueError(f"Unknown methods {sorted(unknown)}: expected some of {', '.join(METHODS)}")
     if ablation is not None and ablation not in ABLATIONS:
         raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
+    if variants is not None and ablation is None:
+        raise ValueError("variants selects among an ablation's variants: give the ablation too")
     if ablation is not None:
-        check_ablation(ablation, cells, preset)
+        check_ablation(ablation, cells, preset, variants)
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
     layout = Layout(root, data_dir, preset)
     if any(method in PEER_METHODS for method in methods):
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()
-    stages = plan(preset, cells, tasks, seeds, methods, ablation, layout)
+    stages = plan(preset, cells, tasks, seeds, methods, ablation, layout, variants)
     todo = [[job for job in stage if not is_done(job, layout)] for stage in stages]
     bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)
     bar.update(sum(len(stage) for stage in stages) - sum(len(stage) for stage in todo))
@@ -933,6 +954,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS))
     parser.add_argument("--ablation", choices=sorted(ABLATIONS), default=None)
+    parser.add_argument("--variants", nargs="+", default=None, help="with --ablation: its variants to run, e.g. K=1 K=3")
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (one torch thread each)")
     args = parser.parse_args(argv)
     cells = list(TRACKED_CELLS)
@@ -955,6 +977,7 @@ def main(argv: list[str] | None = None) -> int:
         args.ablation,
         args.jobs,
         command=command,
+        variants=args.variants,
     )
     print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
     return 0

@@ -12,6 +12,7 @@ from sb3_hip3.benchmark import (
     RUN_COLUMNS,
     Job,
     Layout,
+    check_ablation,
     collect_pools,
     collect_runs,
     default_variant,
@@ -99,6 +100,20 @@ def test_ablation_variants_share_the_offline_pool(tmp_path):
     refvec = plan("smoke", CELL, ("same",), (0,), ("hip3",), "refvec", layout)
     assert len([job for job in refvec[-2] if job.kind == "offline"]) == 3
     assert Job("online", "hip3", "Hopper-v4", "random", 0, "same").name == "online-hip3-hopper-random-same-seed0"
+
+
+def test_an_ablation_can_run_some_of_its_variants(tmp_path):
+    layout = Layout(str(tmp_path), None, "smoke")
+    stages = plan("smoke", CELL, ("same", "novel"), (0,), ("hip3",), "k", layout, ["K=3", "K=1"])
+    # The ablation's order, whatever the order asked.
+    assert [job.variant for job in stages[-1]] == ["K=1", "K=1", "K=3", "K=3"]
+    with pytest.raises(ValueError, match=r"no variant \['K=2'\]"):
+        run_benchmark("smoke", str(tmp_path), cells=CELL, ablation="k", variants=["K=2"], progress_bar=False)
+    with pytest.raises(ValueError, match="give the ablation"):
+        run_benchmark("smoke", str(tmp_path), cells=CELL, variants=["K=1"], progress_bar=False)
+    assert not os.listdir(tmp_path)
+    # smoke's 4-policy pool refuses K = 5 and 10 (test_bad_arguments), not the variants left out.
+    check_ablation("k", CELL, "smoke", ["K=1", "K=3"])
 
 
 @pytest.mark.parametrize("ablation", sorted(ABLATIONS))
