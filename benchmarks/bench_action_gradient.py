@@ -33,8 +33,9 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
-from bench_topk import ENV_IDS, hip3_pool_path
+from bench_topk import hip3_pool_path
 
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Layout
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3.pool import ParetoPool
@@ -114,7 +115,7 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     th.set_num_threads(1)
-    env_id = ENV_IDS[args.cell.split("-", 1)[0]]
+    env_id = FAMILY_ENV_IDS[args.cell.split("-", 1)[0]]
     dataset = load_dataset(os.path.join(args.data_dir, f"{args.cell}.npz"), env_id=env_id)
     rng = np.random.default_rng(0)
     index = rng.choice(len(dataset.observations), size=args.states, replace=False)
@@ -123,7 +124,8 @@ def main() -> None:
     for seed in args.seeds:
         pool_path = hip3_pool_path(args.results, args.preset, args.cell, seed)
         pool_dirs.append((seed, os.path.dirname(pool_path)))
-        ensemble = ProbabilisticEnsemble.load(os.path.join(os.path.dirname(os.path.dirname(pool_path)), "ensemble.pt"), "cpu")
+        layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+        ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(env_id, args.cell.split("-", 1)[1], seed), "cpu")
         for entry in ParetoPool.load(pool_path):
             model = entry.load_model("cpu", MOSAIC)
             assert isinstance(model, MOSAIC)

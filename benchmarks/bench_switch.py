@@ -56,12 +56,11 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
-from bench_topk import ENV_IDS
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.benchmark import Job, Layout, _hip3
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout, _hip3
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -306,7 +305,7 @@ def run(
     episodes: int,
 ) -> list[dict[str, Any]]:
     family, kind = cell.split("-", 1)
-    env_id = ENV_IDS[family]
+    env_id = FAMILY_ENV_IDS[family]
     layout = Layout(os.path.join(results, preset), data_dir, preset)
     job = Job("online", "hip3", env_id, kind, seed, task)
     hip3 = _hip3(job, layout, preset)

@@ -26,7 +26,7 @@ import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 
-from sb3_hip3.benchmark import Layout
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Layout
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -34,13 +34,11 @@ from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 
-ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
-
 
 def hip3_pool_path(results: str, preset: str, cell: str, seed: int) -> str:
     """The ``pool.zip`` of a benchmark's HiP3 offline job for ``cell`` (``<family>-<kind>``) and ``seed``."""
     family, kind = cell.split("-", 1)
-    artifacts = Layout(os.path.join(results, preset), None, preset).artifacts(ENV_IDS[family], kind, seed)
+    artifacts = Layout(os.path.join(results, preset), None, preset).artifacts(FAMILY_ENV_IDS[family], kind, seed)
     paths = sorted(glob.glob(os.path.join(artifacts, "hip3-*", "pool.zip")))
     if not paths:
         raise FileNotFoundError(f"No HiP3 pool under {artifacts}: run the benchmark's offline job first")
@@ -107,7 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     family = args.cell.split("-", 1)[0]
-    env_id = ENV_IDS[family]
+    env_id = FAMILY_ENV_IDS[family]
     rows = []
     for seed in args.seeds:
         pool_path = hip3_pool_path(args.results, args.preset, args.cell, seed)

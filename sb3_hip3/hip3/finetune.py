@@ -95,15 +95,15 @@ class UncertaintyBrake(nn.Module):
 @dataclass
 class Arm:
     """
-    One pool policy being fine-tuned: its networks (actor, critic pair), its own SAC temperature and, when it keeps
-    its offline trade-off, the critic SAC trains (``Q_r + w Q_u``, with its target view) and the reward bonus
-    ``w u_hat`` added to every batch.
+    One pool policy being fine-tuned: its networks (actor, critic pair), its own SAC temperature and, when SAC trains
+    another view than the policy's own critic, that view (``Q_r + w Q_u`` when the arm keeps its offline trade-off,
+    with its target view and the reward bonus ``w u_hat`` added to every batch; wrapped in the uncertainty brake).
     """
 
     policy: BasePolicy
     log_ent_coef: th.Tensor
     ent_coef_optimizer: th.optim.Adam
-    critic: TradeoffCritic | None = None
+    critic: nn.Module | None = None
     critic_target: TradeoffCritic | None = None
     reward_bonus: UtilityFn | None = None
     #: The actor's parameters at the switch (what :meth:`HierarchicalSAC.anchor` pulls it back toward).
@@ -258,20 +258,24 @@ class HierarchicalSAC(SAC):
         if self.max_ent_coef is not None:
             cap_entropy_coefficient(optimizer, log_ent_coef, self.max_ent_coef)
         offline_actor = [p.detach().clone() for p in policy.actor.parameters()] if self.anchor_coef > 0 else None
-        if not self.tradeoff or not hasattr(policy, "critic_u"):
-            return Arm(policy, log_ent_coef, optimizer, offline_actor=offline_actor)
-        weight = float(model.utility_weight())
-        critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
-        critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
-        critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
+        arm = Arm(policy, log_ent_coef, optimizer, offline_actor=offline_actor)
         utility_fn = self.utility_fn
-        assert utility_fn is not None
+        if self.tradeoff and hasattr(policy, "critic_u"):
+            assert utility_fn is not None
+            weight = float(model.utility_weight())
+            critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
+            critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
 
-        @th.no_grad()
-        def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-            return weight * utility_fn(observations, actions)
+            @th.no_grad()
+            def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+                return weight * utility_fn(observations, actions)
 
-        return Arm(policy, log_ent_coef, optimizer, critic, critic_target, bonus, offline_actor)
+            arm.critic, arm.reward_bonus = critic, bonus
+            arm.critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
+        if self.uncertainty_brake > 0.0:
+            assert utility_fn is not None
+            arm.critic = UncertaintyBrake(arm.critic or policy.critic, utility_fn, self.uncertainty_brake)
+        return arm
 
     def anchor_fraction(self, t: int) -> float:
         """b_t, the fraction of the way back to the switch an arm's actor moves after its update at real step t."""
@@ -293,13 +297,11 @@ class HierarchicalSAC(SAC):
     def _create_aliases(self) -> None:
         super()._create_aliases()
         arms = getattr(self, "arms", None)
+        # SAC.train reads self.critic / critic_target: the active arm's views of its critics, where it has them.
         if arms and arms[self.active_arm].critic is not None:
-            # SAC.train reads self.critic / critic_target: the trade-off view of the active arm's two critics.
             self.critic = arms[self.active_arm].critic  # type: ignore[assignment]
+        if arms and arms[self.active_arm].critic_target is not None:
             self.critic_target = arms[self.active_arm].critic_target  # type: ignore[assignment]
-        if arms and self.uncertainty_brake > 0.0:
-            assert self.utility_fn is not None
-            self.critic = UncertaintyBrake(self.critic, self.utility_fn, self.uncertainty_brake)  # type: ignore[assignment]
 
     def select_arm(self, arm: int) -> None:
         """Make arm ``arm`` the policy that acts at the next step and that the next ``train`` updates."""
