@@ -195,6 +195,9 @@ class Layout:
     root: str
     data_dir: str | None
     preset: str = "mini"
+    #: For an ablation, the root of the preset's own grid (``<out>/<preset>``): a variant whose settings equal the
+    #: preset's takes that grid's finished result instead of running the same job again.
+    grid_root: str | None = None
 
     def dataset_path(self, env_id: str, kind: str) -> str:
         name = f"{env_family(env_id)}-{kind}.npz"
@@ -476,12 +479,31 @@ def _write_json(path: str, content: Any) -> None:
         tmp.write_text(json.dumps(content, indent=2))
 
 
-def finished_twin(job: Job, layout: Layout) -> Job | None:
-    """For a job of a :data:`DATASET_FREE_METHODS` method: the same job of another dataset, finished, if any."""
-    if job.kind != "online" or job.method not in DATASET_FREE_METHODS:
+def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
+    """
+    A finished online job that computed what ``job`` would, and where its folder is, if any: for a
+    :data:`DATASET_FREE_METHODS` method the same job of another dataset; for an ablation variant whose settings equal
+    the preset's (``K=3`` where the preset's K is 3, say) the preset grid's own job.
+    """
+    if job.kind != "online":
         return None
-    twins = (replace(job, dataset=kind) for kind in DATASET_KINDS if kind != job.dataset)
-    return next((twin for twin in twins if is_done(twin, layout)), None)
+    if job.method in DATASET_FREE_METHODS:
+        twins = (replace(job, dataset=kind) for kind in DATASET_KINDS if kind != job.dataset)
+        twin = next((twin for twin in twins if is_done(twin, layout)), None)
+        if twin is not None:
+            return twin, layout.job_dir(twin)
+    if job.variant and layout.grid_root is not None:
+        grid = Layout(layout.grid_root, layout.data_dir, layout.preset)
+        twin = replace(job, variant="", overrides=())
+        if _without_identity(job_settings(job, layout.preset)) == _without_identity(job_settings(twin, layout.preset)):
+            if is_done(twin, grid):
+                return twin, grid.job_dir(twin)
+    return None
+
+
+def _without_identity(settings: dict[str, Any]) -> dict[str, Any]:
+    """A job's settings less its name (the variant's label and overrides): what it computes."""
+    return {key: value for key, value in settings.items() if key != "job"}
 
 
 def execute(job: Job, layout: Layout, preset: str) -> str:
@@ -491,13 +513,16 @@ def execute(job: Job, layout: Layout, preset: str) -> str:
     os.makedirs(job_dir, exist_ok=True)
     # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
     expected_hash = settings_hash(job, preset)
-    twin = finished_twin(job, layout)
-    if twin is not None:
-        with open(os.path.join(layout.job_dir(twin), "done.json")) as file:
+    found = finished_twin(job, layout)
+    if found is not None:
+        twin, twin_dir = found
+        with open(os.path.join(twin_dir, "done.json")) as file:
             result = json.load(file)
-        source = result.get("same_as", twin.name)
+        # A twin of this grid by its name, one of the preset's grid by its folder under the results root.
+        local = twin_dir == layout.job_dir(twin)
+        source = result.get("same_as", twin.name if local else os.path.relpath(twin_dir, os.path.dirname(layout.root)))
         with open(os.path.join(job_dir, "log.txt"), "a") as log:
-            log.write(f"== {job.name}: {job.method} does not read the dataset; the result of {source} copied\n")
+            log.write(f"== {job.name}: the same settings as {source}, whose result is copied\n")
         # No compute was spent here: the run's time stays with the job that ran it.
         result.update(job=asdict(job), settings_hash=expected_hash, same_as=source, wall_s=0.0)
         _write_json(os.path.join(job_dir, "done.json"), result)
@@ -638,7 +663,7 @@ def run_benchmark(
     if ablation is not None:
         check_ablation(ablation, cells, preset, variants)
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
-    layout = Layout(root, data_dir, preset)
+    layout = Layout(root, data_dir, preset, grid_root=None if ablation is None else os.path.join(out_dir, preset))
     if any(method in PEER_METHODS for method in methods):
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()

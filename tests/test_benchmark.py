@@ -17,6 +17,7 @@ from sb3_hip3.benchmark import (
     collect_runs,
     default_variant,
     execute,
+    finished_twin,
     hip3_standing,
     is_done,
     main,
@@ -233,6 +234,32 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     assert done["records"] == [record] and done["same_as"] == twin.name and done["job"]["dataset"] == "medium-replay"
     assert done["wall_s"] == 0.0
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
+
+
+def test_a_variant_with_the_presets_settings_takes_the_grids_result(tmp_path):
+    grid = Layout(str(tmp_path / "smoke"), None, "smoke")
+    layout = Layout(str(tmp_path / "smoke-ablation-ascent"), None, "smoke", grid_root=grid.root)
+    mgda, unit = plan("smoke", CELL, ("same",), (0,), ("hip3",), "ascent", layout)[-1]
+    assert (mgda.variant, unit.variant) == ("ascent=mgda", "ascent=unit")
+    grid_job = dataclasses.replace(mgda, variant="", overrides=())
+    record = {"online_steps": 300, "normalized_score": 4.0, "return": 80.0}
+    os.makedirs(grid.job_dir(grid_job))
+    done_path = os.path.join(grid.job_dir(grid_job), "done.json")
+
+    def write_grid_result(settings):
+        result = {"job": dataclasses.asdict(grid_job), "settings_hash": settings, "wall_s": 9.0, "records": [record]}
+        with open(done_path, "w") as file:
+            json.dump(result, file)
+
+    # A grid result of other settings (an edited YAML) is not the variant's.
+    write_grid_result("0" * 40)
+    assert finished_twin(mgda, layout) is None
+    write_grid_result(settings_hash(grid_job, "smoke"))
+    assert finished_twin(unit, layout) is None
+    assert execute(mgda, layout, "smoke") == mgda.name and is_done(mgda, layout)
+    done = json.load(open(os.path.join(layout.job_dir(mgda), "done.json")))
+    assert done["records"] == [record] and done["wall_s"] == 0.0
+    assert done["same_as"] == os.path.join("smoke", "jobs", grid_job.name) and done["job"]["variant"] == "ascent=mgda"
 
 
 def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
