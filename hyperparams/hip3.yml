@@ -29,6 +29,9 @@ paper: &paper
   # policy, the fraction falling to 0 over anchor_steps real steps (null: constant). 0: Alg. 1.
   anchor_coef: 0.0
   anchor_steps: null
+  # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
+  # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
+  bc_steps: 0
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.

@@ -131,6 +131,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "anchor=0.5": {"anchor_coef": 0.5},
         "anchor=0.5 to 0 over 5000": {"anchor_coef": 0.5, "anchor_steps": 5000},
     },
+    # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning (10,000 steps: the NLL flat well before).
+    "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},
 }
 #: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
 ONLINE_ONLY_KEYS = frozenset(
@@ -166,6 +168,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "uncertainty_brake": 0.0,
     "anchor_coef": 0.0,
     "anchor_steps": None,
+    "bc_steps": 0,
 }
 
 

@@ -1,3 +1,5 @@
+import io
+import json
 import os
 import zipfile
 from types import SimpleNamespace
@@ -565,3 +567,28 @@ def test_the_anchor_falls_linearly_to_zero_over_anchor_steps():
 def test_the_anchor_settings_are_checked(kwargs):
     with pytest.raises(ValueError, match="anchor"):
         HiP3("Hopper-v4", **kwargs)
+
+
+def test_behaviour_cloning_starts_every_policy_at_the_datas_actions(tmp_path, hopper_dataset, monkeypatch):
+    # Actions that a state determines, so that a policy can be cloned from them.
+    observations = hopper_dataset.observations
+    standardized = (observations - observations.mean(axis=0)) / observations.std(axis=0)
+    actions = np.tanh(standardized[:, 2:5]).astype(np.float32)
+    dataset = as_offline_dataset({**hopper_dataset.to_dict(), "actions": actions})
+    # No MOSAIC gradient step: every snapshot is the policy as line 6 initialized it.
+    monkeypatch.setattr(MOSAIC, "train", lambda self, gradient_steps, batch_size=64: None)
+    errors = {}
+    for bc_steps in (0, 1000):
+        run_dir = str(tmp_path / f"bc{bc_steps}")
+        hip3 = HiP3("Hopper-v4", run_dir=run_dir, **{**TINY_HIP3, "bc_steps": bc_steps}).learn_offline(dataset)
+        errors[bc_steps] = []
+        for entry in hip3.pool:
+            model = MOSAIC.load(io.BytesIO(entry.model_bytes), device="cpu")
+            predicted, _ = model.predict(dataset.observations, deterministic=True)
+            errors[bc_steps].append(float(((predicted - actions) ** 2).mean()))
+    assert max(errors[1000]) < 0.3 * min(errors[0])
+    logged = pd.read_csv(os.path.join(str(tmp_path), "bc1000", "offline", "ref0", "logs", "progress.csv"))
+    assert logged["bc/mse_last"].dropna().iloc[0] < logged["bc/mse_first"].dropna().iloc[0] / 2
+    # A run without behaviour cloning describes its jobs as before the option existed (old run folders resume).
+    with open(os.path.join(str(tmp_path), "bc0", "offline", "ref0", "job.json")) as file:
+        assert "bc_steps" not in json.load(file)

@@ -107,6 +107,7 @@ HIP3_KEYS = (
     "uncertainty_brake",
     "anchor_coef",
     "anchor_steps",
+    "bc_steps",
     "ensemble_kwargs",
     "eval_freq",
     "n_eval_episodes",

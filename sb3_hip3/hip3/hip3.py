@@ -118,6 +118,9 @@ class HiP3:
         Not in the paper: it holds a pool policy through SAC's first steps, which otherwise lose it
         (``benchmarks/results/switch``).
     :param anchor_steps: see ``anchor_coef``.
+    :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
+        initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
+        dataset (maximum likelihood, as P3 does), on top of the offline budget.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -169,6 +172,7 @@ class HiP3:
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         anchor_steps: int | None = None,
+        bc_steps: int = 0,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -195,6 +199,8 @@ class HiP3:
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if uncertainty_brake < 0:
             raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
+        if bc_steps < 0:
+            raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -226,6 +232,7 @@ class HiP3:
         self.online_objective = online_objective
         self.uncertainty_brake = uncertainty_brake
         self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
+        self.bc_steps = bc_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -382,6 +389,10 @@ class HiP3:
         if not os.path.exists(start_states_path):
             with atomic_path(start_states_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.observations)
+        actions_path = os.path.join(self.run_dir, "model", "dataset_actions.npy")
+        if self.bc_steps and not os.path.exists(actions_path):
+            with atomic_path(actions_path) as tmp, open(tmp, "wb") as file:
+                np.save(file, dataset.actions)
         assert self.objective_scale is not None and self.kappa_value is not None
         mosaic_kwargs = {
             "kappa": self.kappa_value,
@@ -408,6 +419,8 @@ class HiP3:
                 job_dir=os.path.join(self.run_dir, "offline", f"ref{i}"),
                 ensemble_path=os.path.join(self.run_dir, "model", "ensemble.pt"),
                 start_states_path=start_states_path,
+                bc_steps=self.bc_steps,
+                actions_path=actions_path if self.bc_steps else None,
                 env_id=self.env_id,
                 n_global_blocks=self.n_global_blocks,
                 n_local_blocks=self.n_local_blocks,

@@ -23,6 +23,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
+from sb3_hip3.common.behaviour_cloning import behaviour_clone
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
@@ -52,6 +53,11 @@ class ReferenceVectorJob:
     :param mosaic_kwargs: MOSAIC constructor arguments (reward bounds, kappa, psi, network sizes, ...).
     :param penalty_coef: when set, the job trains SB3's SAC on ``r_hat - penalty_coef * u`` instead of MOSAIC (the
         linear-scalarization baseline); the reference vectors are then unused, the budget and snapshots the same.
+    :param bc_steps: line 6's initialization: 0 keeps SB3's; n > 0 first fits the new policy's actor to the
+        dataset's actions by ``n`` steps of behaviour cloning (:func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`,
+        MOSAIC's batch size and learning rate).
+    :param actions_path: with ``bc_steps``, ``.npy`` of the dataset's actions in the env's units, row for row with
+        the start states.
     """
 
     index: int
@@ -71,6 +77,8 @@ class ReferenceVectorJob:
     model_eval_horizon: int
     mosaic_kwargs: dict[str, Any] = field(default_factory=dict)
     penalty_coef: float | None = None
+    bc_steps: int = 0
+    actions_path: str | None = None
     log_formats: tuple[str, ...] = ("csv",)
     seed: int | None = None
     device: str = "auto"
@@ -140,6 +148,8 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     else:
         model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
     model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
+    if progress["blocks_done"] == 0 and job.bc_steps > 0:
+        _clone_behaviour(model, job, start_states)
 
     for block in range(progress["blocks_done"], len(plan)):
         phase, j, vector = plan[block]
@@ -180,12 +190,40 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     return _records(job, progress)
 
 
+def _clone_behaviour(model: SAC, job: ReferenceVectorJob, observations: np.ndarray) -> None:
+    """Line 6 by behaviour cloning: the new policy's actor fitted to the dataset's actions (logged under ``bc/``)."""
+    if job.actions_path is None:
+        raise ValueError("bc_steps > 0 needs actions_path, the dataset's actions")
+    actions = np.load(job.actions_path)
+    first, last = behaviour_clone(
+        model.actor,
+        observations,
+        model.policy.scale_action(actions),
+        job.bc_steps,
+        batch_size=model.batch_size,
+        learning_rate=model.lr_schedule(1.0),
+        seed=job.seed,
+    )
+    model.logger.record("bc/mse_first", first)
+    model.logger.record("bc/mse_last", last)
+    model.logger.record("bc/steps", job.bc_steps)
+    model.logger.dump(0)
+
+
 def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str, Any]]:
     return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
 
 
 #: Job fields that do not change what a job computes: a folder may move, or a job run on another device.
-_RUN_ONLY_FIELDS = ("job_dir", "ensemble_path", "start_states_path", "log_formats", "device", "n_threads")
+_RUN_ONLY_FIELDS = (
+    "job_dir",
+    "ensemble_path",
+    "start_states_path",
+    "actions_path",
+    "log_formats",
+    "device",
+    "n_threads",
+)
 
 
 def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
@@ -195,4 +233,7 @@ def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
     Written next to the job, so that a run resumed in the same folder can check that it is the same job.
     """
     description = {key: value for key, value in asdict(job).items() if key not in _RUN_ONLY_FIELDS}
+    if not job.bc_steps:
+        # A job without behaviour cloning reads as it did before the option existed: its run folders resume.
+        del description["bc_steps"]
     return json.loads(json.dumps(description, default=lambda value: f"{value.__module__}.{value.__qualname__}"))
