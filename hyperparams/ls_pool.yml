@@ -101,7 +101,7 @@ mini:
   n_offline_policies: 10
   n_model_eval_rollouts: 20
   n_timesteps: 10000
-  n_online_policies: 3
+  n_online_policies: 1             # as hip3.yml's (benchmarks/results/mini-ablation-k)
   topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000

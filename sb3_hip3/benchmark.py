@@ -198,9 +198,19 @@ class Layout:
     root: str
     data_dir: str | None
     preset: str = "mini"
-    #: For an ablation, the root of the preset's own grid (``<out>/<preset>``): a variant whose settings equal the
-    #: preset's takes that grid's finished result instead of running the same job again.
-    grid_root: str | None = None
+    #: The folder holding this preset's grid (``<preset>``) and ablations (``<preset>-ablation-<a>``): an online job
+    #: finished in one of them with the same settings as a job here is that job's result (``K=3`` of the K ablation
+    #: is the grid's HiP3 when the preset's K is 3). None: look nowhere else.
+    results_root: str | None = None
+
+    def sibling_roots(self) -> list[tuple[str, str | None]]:
+        """The other results folders of this preset under ``results_root``, each with its ablation (None: the grid)."""
+        if self.results_root is None:
+            return []
+        roots: list[tuple[str, str | None]] = [(os.path.join(self.results_root, self.preset), None)]
+        roots += [(os.path.join(self.results_root, f"{self.preset}-ablation-{name}"), name) for name in ABLATIONS]
+        here = os.path.abspath(self.root)
+        return [(root, ablation) for root, ablation in roots if os.path.abspath(root) != here and os.path.isdir(root)]
 
     def dataset_path(self, env_id: str, kind: str) -> str:
         name = f"{env_family(env_id)}-{kind}.npz"
@@ -485,8 +495,9 @@ def _write_json(path: str, content: Any) -> None:
 def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
     """
     A finished online job that computed what ``job`` would, and where its folder is, if any: for a
-    :data:`DATASET_FREE_METHODS` method the same job of another dataset; for an ablation variant whose settings equal
-    the preset's (``K=3`` where the preset's K is 3, say) the preset grid's own job.
+    :data:`DATASET_FREE_METHODS` method the same job of another dataset; for HiP3 the job of the grid or of an
+    ablation variant of :meth:`Layout.sibling_roots` whose settings are ``job``'s (measured: the mini K ablation's
+    ``K=3`` reproduced the grid's HiP3 runs bit for bit).
     """
     if job.kind != "online":
         return None
@@ -495,12 +506,16 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
         twin = next((twin for twin in twins if is_done(twin, layout)), None)
         if twin is not None:
             return twin, layout.job_dir(twin)
-    if job.variant and layout.grid_root is not None:
-        grid = Layout(layout.grid_root, layout.data_dir, layout.preset)
-        twin = replace(job, variant="", overrides=())
-        if _without_identity(job_settings(job, layout.preset)) == _without_identity(job_settings(twin, layout.preset)):
-            if is_done(twin, grid):
-                return twin, grid.job_dir(twin)
+    if job.method != "hip3":
+        return None
+    computes = _without_identity(job_settings(job, layout.preset))
+    for root, ablation in layout.sibling_roots():
+        sibling = Layout(root, layout.data_dir, layout.preset)
+        named = {"": {}} if ablation is None else ABLATIONS[ablation]
+        for variant, overrides in named.items():
+            twin = replace(job, variant=variant, overrides=tuple(sorted(overrides.items())))
+            if _without_identity(job_settings(twin, layout.preset)) == computes and is_done(twin, sibling):
+                return twin, sibling.job_dir(twin)
     return None
 
 
@@ -631,6 +646,8 @@ def check_ablation(
                     HiP3(env_id, run_dir=run_dir, **settings)
                 except ValueError as error:
                     problems.append(f"{name} on {env_id}: {error}")
+                if ablation == "bandit" and settings["n_online_policies"] == 1:
+                    problems.append(f"{name} on {env_id}: one online policy leaves the bandit nothing to choose")
     if problems:
         raise ValueError(f"Ablation {ablation!r} cannot run at preset {preset!r}:\n" + "\n".join(problems))
 
@@ -666,7 +683,7 @@ def run_benchmark(
     if ablation is not None:
         check_ablation(ablation, cells, preset, variants)
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
-    layout = Layout(root, data_dir, preset, grid_root=None if ablation is None else os.path.join(out_dir, preset))
+    layout = Layout(root, data_dir, preset, results_root=out_dir)
     if any(method in PEER_METHODS for method in methods):
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()

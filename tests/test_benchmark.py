@@ -140,6 +140,10 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match=r"K=5 on Hopper-v4: n_online_policies \(5\) exceeds n_offline_policies \(4\)"):
         run_benchmark("smoke", str(tmp_path), cells=CELL, ablation="k", progress_bar=False)
     assert not os.path.exists(tmp_path / "smoke-ablation-k")
+    # mini's one online policy leaves a bandit ablation nothing to compare.
+    with pytest.raises(ValueError, match="bandit=ucb on Hopper-v4: one online policy leaves the bandit nothing to choose"):
+        check_ablation("bandit", CELL, "mini")
+    check_ablation("bandit", CELL, "smoke")
     with pytest.raises(SystemExit):
         main(["--only", "ant-random"])
 
@@ -236,30 +240,46 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
 
 
+def _write_result(layout, job, settings, record):
+    os.makedirs(layout.job_dir(job), exist_ok=True)
+    result = {"job": dataclasses.asdict(job), "settings_hash": settings, "wall_s": 9.0, "records": [record]}
+    with open(os.path.join(layout.job_dir(job), "done.json"), "w") as file:
+        json.dump(result, file)
+
+
 def test_a_variant_with_the_presets_settings_takes_the_grids_result(tmp_path):
-    grid = Layout(str(tmp_path / "smoke"), None, "smoke")
-    layout = Layout(str(tmp_path / "smoke-ablation-ascent"), None, "smoke", grid_root=grid.root)
+    grid = Layout(str(tmp_path / "smoke"), None, "smoke", results_root=str(tmp_path))
+    layout = Layout(str(tmp_path / "smoke-ablation-ascent"), None, "smoke", results_root=str(tmp_path))
     mgda, unit = plan("smoke", CELL, ("same",), (0,), ("hip3",), "ascent", layout)[-1]
     assert (mgda.variant, unit.variant) == ("ascent=mgda", "ascent=unit")
     grid_job = dataclasses.replace(mgda, variant="", overrides=())
     record = {"online_steps": 300, "normalized_score": 4.0, "return": 80.0}
-    os.makedirs(grid.job_dir(grid_job))
-    done_path = os.path.join(grid.job_dir(grid_job), "done.json")
-
-    def write_grid_result(settings):
-        result = {"job": dataclasses.asdict(grid_job), "settings_hash": settings, "wall_s": 9.0, "records": [record]}
-        with open(done_path, "w") as file:
-            json.dump(result, file)
-
     # A grid result of other settings (an edited YAML) is not the variant's.
-    write_grid_result("0" * 40)
+    _write_result(grid, grid_job, "0" * 40, record)
     assert finished_twin(mgda, layout) is None
-    write_grid_result(settings_hash(grid_job, "smoke"))
+    _write_result(grid, grid_job, settings_hash(grid_job, "smoke"), record)
     assert finished_twin(unit, layout) is None
     assert execute(mgda, layout, "smoke") == mgda.name and is_done(mgda, layout)
     done = json.load(open(os.path.join(layout.job_dir(mgda), "done.json")))
     assert done["records"] == [record] and done["wall_s"] == 0.0
     assert done["same_as"] == os.path.join("smoke", "jobs", grid_job.name) and done["job"]["variant"] == "ascent=mgda"
+
+
+def test_the_grid_takes_a_finished_variant_of_its_own_settings(tmp_path):
+    grid = Layout(str(tmp_path / "smoke"), None, "smoke", results_root=str(tmp_path))
+    bandits = Layout(str(tmp_path / "smoke-ablation-bandit"), None, "smoke", results_root=str(tmp_path))
+    grid_job = plan("smoke", CELL, ("same",), (0,), ("hip3",), None, grid)[-1][0]
+    linucb, ucb = (Job(**{**dataclasses.asdict(grid_job), "variant": name, "overrides": tuple(sorted(o.items()))})
+                   for name, o in list(ABLATIONS["bandit"].items())[:2])  # fmt: skip
+    assert (linucb.variant, ucb.variant) == ("bandit=linucb", "bandit=best")
+    record = {"online_steps": 300, "normalized_score": 5.0, "return": 90.0}
+    _write_result(bandits, ucb, settings_hash(ucb, "smoke"), record)
+    # Another bandit is another run; the preset's own bandit is the grid's run.
+    assert finished_twin(grid_job, grid) is None
+    _write_result(bandits, linucb, settings_hash(linucb, "smoke"), record)
+    assert finished_twin(grid_job, grid) == (linucb, bandits.job_dir(linucb))
+    # Without results_root a layout looks nowhere else.
+    assert finished_twin(grid_job, Layout(grid.root, None, "smoke")) is None
 
 
 def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
@@ -279,7 +299,7 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     write_report(Layout(str(tmp_path), None, "smoke"), ablation, "smoke", "pool")
     report = open(os.path.join(tmp_path, "REPORT.md")).read()
     # An ablation's verdicts are about HiP3 as the preset configures it against its variants.
-    assert default_variant("k", "Hopper-v4", "mini") == "K=3" and default_variant("k", "Hopper-v4", "paper") == "K=5"
+    assert default_variant("k", "Hopper-v4", "mini") == "K=1" and default_variant("k", "Hopper-v4", "paper") == "K=5"
     assert default_variant("psi", "Hopper-v4", "paper") == "psi=-0.999"
     assert (
         "## Where hip3[with pool] wins and where it loses" in report
