@@ -120,7 +120,8 @@ class HiP3:
     :param anchor_steps: see ``anchor_coef``.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
-        dataset (maximum likelihood, as P3 does), on top of the offline budget.
+        dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
+        starts its policies from behaviour cloning too), on top of the offline budget.
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
