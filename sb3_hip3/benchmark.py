@@ -132,7 +132,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "anchor=0.5 to 0 over 5000": {"anchor_coef": 0.5, "anchor_steps": 5000},
     },
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
-    # the squared error is within 2 % of its 20,000-step value (24 s on one core).
+    # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
     "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},
 }
 #: HiP3 settings that change only the online stage: variants differing in these share one offline pool.

@@ -23,12 +23,12 @@ def behaviour_clone(
     """
     Fit ``actor``'s mean action ``tanh(mu(s))`` to the dataset's actions by least squares, in place.
 
-    Least squares on the mean, not maximum likelihood of the squashed Gaussian: on data with saturated actions (Hopper
-    medium-replay) the likelihood is maximized by a wide Gaussian whose mass piles up at the box's edges (its tanh
-    Jacobian is unbounded there), and the mean action then fits no better than SB3's initial one (measured: mean
-    squared error 0.40 after 20,000 steps either way). The spread stays where SB3 initializes it, for SAC's
-    temperature to tune. Its own Adam optimizer, not the actor's: the RL optimizer that follows starts with clear
-    moments.
+    Least squares on the mean, not maximum likelihood of the squashed Gaussian: on Hopper medium-replay the mean action
+    fits better this way (held-out squared error 0.173 vs 0.191 after 10,000 steps, 0.166 vs 0.182 after 20,000;
+    ``benchmarks/results/behaviour_cloning.md``) at about 3/4 of the time per step, and the likelihood's optimum
+    depends on how far the data's saturated actions are pulled inside the box, where its tanh Jacobian is unbounded.
+    The spread stays where SB3 initializes it, for SAC's temperature to tune. Its own Adam optimizer, not the
+    actor's: the RL optimizer that follows starts with clear moments.
 
     :param actor: an SB3 SAC actor (a MOSAIC policy's too).
     :param observations: (N, obs_dim) states in the env's units.
