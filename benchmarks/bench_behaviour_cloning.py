@@ -12,6 +12,8 @@ dataset's, and the policy's mean standard deviation before the squashing, on 5,0
 
 import argparse
 import os
+import shlex
+import sys
 import time
 
 import gymnasium as gym
@@ -79,15 +81,10 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     th.set_num_threads(1)
-    command = "python benchmarks/bench_behaviour_cloning.py " + " ".join(
-        f"--{key.replace('_', '-')} {' '.join(map(str, value)) if isinstance(value, list) else value}"
-        for key, value in vars(args).items()
-        if value is not None
-    )
     lines = [
         "# Behaviour cloning: which loss fits a dataset's actions",
         "",
-        f"`{command}`",
+        f"`{shlex.join(['python', *sys.argv])}`",
         "",
         f"SB3 SAC actor ({args.net}x{args.net}, seed 0), Adam 3e-4, batch 256; on {HELD_OUT:,} held-out rows: the mean",
         "squared error of the deterministic action tanh(mu(s)) against the dataset's (the box's units) and the mean",

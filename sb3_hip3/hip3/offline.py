@@ -214,6 +214,9 @@ def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str
     return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
 
 
+#: Opt-in job fields at the value that leaves the job as it was before the field existed: a description leaves them
+#: out there, so that run folders made before the field resume.
+_OPT_IN_FIELDS: dict[str, Any] = {"bc_steps": 0}
 #: Job fields that do not change what a job computes: a folder may move, or a job run on another device.
 _RUN_ONLY_FIELDS = (
     "job_dir",
@@ -232,8 +235,9 @@ def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
 
     Written next to the job, so that a run resumed in the same folder can check that it is the same job.
     """
-    description = {key: value for key, value in asdict(job).items() if key not in _RUN_ONLY_FIELDS}
-    if not job.bc_steps:
-        # A job without behaviour cloning reads as it did before the option existed: its run folders resume.
-        del description["bc_steps"]
+    description = {
+        key: value
+        for key, value in asdict(job).items()
+        if key not in _RUN_ONLY_FIELDS and not (key in _OPT_IN_FIELDS and value == _OPT_IN_FIELDS[key])
+    }
     return json.loads(json.dumps(description, default=lambda value: f"{value.__module__}.{value.__qualname__}"))
