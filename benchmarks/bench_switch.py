@@ -60,7 +60,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout, _hip3
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout, build_hip3
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -308,7 +308,7 @@ def run(
     env_id = FAMILY_ENV_IDS[family]
     layout = Layout(os.path.join(results, preset), data_dir, preset)
     job = Job("online", "hip3", env_id, kind, seed, task)
-    hip3 = _hip3(job, layout, preset)
+    hip3 = build_hip3(job, layout, preset)
     hip3.learn_offline(load_dataset(layout.dataset_path(env_id, kind), env_id=env_id))
     hook = _variant(variant)(hip3)
     task_env = env_id if task == "same" else novel_env_id(env_id)

@@ -33,7 +33,7 @@ from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
@@ -143,14 +143,9 @@ def resolve_dataset(spec: str, env_id: str, preset: str, data_dir: str, seed: in
     return dataset
 
 
-def write_atomically(path: str, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
-
-
 def write_evaluations(folder: str, env_id: str, records: list[dict[str, Any]]) -> pd.DataFrame:
     frame = pd.DataFrame(records, columns=list(EVALUATION_COLUMNS))
-    write_atomically(os.path.join(folder, "evaluations.csv"), frame.to_csv(index=False))
+    write_text_atomically(os.path.join(folder, "evaluations.csv"), frame.to_csv(index=False))
     return frame
 
 
@@ -394,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
     folder = run_folder(args.log_folder, args.algo, args.env)
-    write_atomically(
+    write_text_atomically(
         os.path.join(folder, "config.yml"), yaml.safe_dump({"args": vars(args), "hyperparams": _plain(hyperparams)})
     )
     if args.verbose:

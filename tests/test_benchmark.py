@@ -181,7 +181,7 @@ def test_a_job_of_other_settings_runs_again_and_leaves_the_report(tmp_path):
 
 
 def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
-    import sb3_hip3.benchmark as benchmark
+    from sb3_hip3.benchmark import settings as benchmark
 
     jobs = {method: Job("online", method, "Hopper-v4", "random", 0, "same") for method in ("hip3", "sac", "mbpo", "mopo_mbpo")}
     before = {method: settings_hash(job, "smoke") for method, job in jobs.items()}

@@ -1,7 +1,6 @@
 """The novel-task envs (paper Appendix A.9): registration, knobs, physics, rewards and pickling."""
 
 import copy
-import inspect
 import pickle
 import warnings
 
@@ -117,15 +116,19 @@ def test_defaults_are_the_novel_task(family, base_id, novel_id, env_cls, base_kn
     assert env.action_space == base_env.action_space
 
 
-def test_novel_task_kwargs_are_the_class_defaults() -> None:
+def test_novel_task_kwargs_are_what_a_default_novel_env_is_built_with() -> None:
     assert set(NOVEL_TASK_KWARGS) == set(KNOWN_FAMILIES)
-    for family, _, _, env_cls, _ in CASES:
-        defaults = {
-            name: parameter.default
-            for name, parameter in inspect.signature(env_cls).parameters.items()
-            if parameter.default is not inspect.Parameter.empty
+    for family, _, novel_id, _, _ in CASES:
+        env = gym.make(novel_id).unwrapped
+        built = {
+            "gravity": float(env.model.opt.gravity[2]),
+            "friction_scale": env.friction_scale,
+            "forward_reward_weight": env._forward_reward_weight,
+            "ctrl_cost_weight": env._ctrl_cost_weight,
+            "reset_noise_scale": env._reset_noise_scale,
         }
-        assert defaults == NOVEL_TASK_KWARGS[family]
+        assert built == pytest.approx(NOVEL_TASK_KWARGS[family]), family
+        env.close()
 
 
 @pytest.mark.parametrize(("family", "base_id", "novel_id", "env_cls", "base_knobs"), CASES, ids=CASE_IDS)

@@ -17,7 +17,7 @@ from stable_baselines3 import SAC
 
 from sb3_hip3 import MOSAIC, ModelEnvVecEnv, OfflineDataset, ProbabilisticEnsemble, get_termination_fn, load_dataset
 from sb3_hip3.common.hyperparams import load_hyperparams
-from sb3_hip3.envs.model_gym_env import MODEL_ENV_ID, ModelGymEnv
+from sb3_hip3.dynamics.model_gym_env import MODEL_ENV_ID, ModelGymEnv
 
 REPO = Path(__file__).resolve().parents[1]
 ZOO_TRAIN = REPO / "zoo_configs" / "train.py"

@@ -35,7 +35,7 @@ from rl_zoo3.utils import StoreDict
 
 import sb3_hip3
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
-from sb3_hip3.envs.model_gym_env import MODEL_ENV_ID
+from sb3_hip3.dynamics.model_gym_env import MODEL_ENV_ID
 
 #: Algorithms whose hyper-parameters this wrapper reads from ``hyperparams/``.
 OUR_HYPERPARAMS = ("sac", "mosaic")

@@ -5,6 +5,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 
 def current_umask() -> int:
@@ -36,3 +37,15 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]
         os.replace(tmp, final)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_text_atomically(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through :func:`atomic_path`: the old file or the whole new one, never a part."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def save_atomically(model: Any, path: str | os.PathLike) -> None:
+    """``model.save`` (an SB3 model) to ``path`` through :func:`atomic_path`."""
+    with atomic_path(path, suffix=".zip") as tmp:
+        model.save(tmp)

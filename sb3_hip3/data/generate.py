@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import atomic_path, save_atomically, write_text_atomically
 from sb3_hip3.common.scores import normalized_score, raw_return
 from sb3_hip3.data.dataset import DATASET_KEYS, OfflineDataset
 from sb3_hip3.data.loaders import make_env
@@ -379,8 +379,7 @@ class _BehaviourRun:
                 self._record_stop(stage, model, evaluation, reached_target=True)
 
     def _record_stop(self, stage: str, model: SAC, evaluation: dict[str, Any], reached_target: bool, **extra: Any) -> None:
-        with atomic_path(self.policy_path(stage)) as tmp:
-            model.save(tmp)
+        save_atomically(model, self.policy_path(stage))
         if stage == "medium":
             _replay_buffer_transitions(model).save(self.medium_replay_path)
         self.progress[stage] = {**evaluation, "reached_target": reached_target, **extra}
@@ -390,8 +389,7 @@ class _BehaviourRun:
     def _checkpoint(self, model: SAC) -> None:
         name = f"checkpoint-{model.num_timesteps}"
         folder = self.run_dir / name
-        with atomic_path(folder / "model.zip") as tmp:
-            model.save(tmp)
+        save_atomically(model, folder / "model.zip")
         with atomic_path(folder / "replay_buffer.pkl") as tmp:
             model.save_replay_buffer(tmp)
         self.progress["checkpoint"] = name
@@ -404,8 +402,7 @@ class _BehaviourRun:
 
     def _save_progress(self) -> None:
         # Written after the files it names, so that it always describes a consistent state of the folder.
-        with atomic_path(self.run_dir / "progress.json") as tmp:
-            tmp.write_text(json.dumps(self.progress, indent=1))
+        write_text_atomically(self.run_dir / "progress.json", json.dumps(self.progress, indent=1))
 
 
 class _DatasetMaker:

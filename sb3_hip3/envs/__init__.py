@@ -5,7 +5,6 @@ Because importing this package registers the ids, ``gym.make("sb3_hip3.envs:Hopp
 has not imported ``sb3_hip3`` yet (e.g. a ``SubprocVecEnv`` worker started with ``forkserver`` or ``spawn``).
 """
 
-from sb3_hip3.envs.model_gym_env import MODEL_ENV_ID, ModelGymEnv, register_model_env
 from sb3_hip3.envs.novel import (
     NOVEL_ENV_IDS,
     NOVEL_TASK_KWARGS,
@@ -19,14 +18,11 @@ from sb3_hip3.envs.registration import register_novel_envs
 register_novel_envs()
 
 __all__ = [
-    "MODEL_ENV_ID",
     "NOVEL_ENV_IDS",
     "NOVEL_TASK_KWARGS",
     "HalfCheetahNovelEnv",
     "HopperNovelEnv",
-    "ModelGymEnv",
     "Walker2dNovelEnv",
     "novel_env_id",
-    "register_model_env",
     "register_novel_envs",
 ]

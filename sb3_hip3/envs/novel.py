@@ -70,37 +70,48 @@ def novel_env_id(env_id: str) -> str:
         raise ValueError(f"No novel task for env id {env_id!r}: expected one of {', '.join(NOVEL_ENV_IDS)}") from None
 
 
-class _NovelDynamicsMixin(MujocoEnv):
+class NovelMujocoEnv(MujocoEnv):
     """
-    Sets gravity and scales geom friction on the MuJoCo model right where the v4 env loads it.
+    The novel task on top of a v4 env: one constructor for the three families, which differ only in the v4 env they
+    extend (the next class in their MRO) and in their default reset noise (``family``).
 
-    Changing the model at load time, rather than after construction, means every consumer of ``self.model``
-    (simulation, renderer) sees the novel physics from the start; ``reset()`` only resets ``mjData``, so the
-    changes persist across episodes.
+    Gravity and geom friction are changed on the MuJoCo model right where the v4 env loads it, so every consumer of
+    ``self.model`` (simulation, renderer) sees the novel physics from the start; ``reset()`` only resets ``mjData``,
+    so the changes persist across episodes.
+
+    :param gravity: z component of the gravity vector (m/s^2); the v4 envs have -9.81.
+    :param friction_scale: factor applied to every geom's friction coefficients (all three columns).
+    :param forward_reward_weight: weight of the forward velocity (m/s) in the reward; the v4 envs have 1.0.
+    :param ctrl_cost_weight: weight of ``sum(action**2)`` in the cost; Hopper-v4 and Walker2d-v4 have 1e-3,
+        HalfCheetah-v4 0.1.
+    :param reset_noise_scale: the v4 env's reset noise (Hopper, Walker2d: half-width of the uniform noise on ``qpos``
+        and ``qvel``; HalfCheetah: that on ``qpos`` and the std of the Gaussian one on ``qvel``); ``None``: the novel
+        task's value for the family (originals 5e-3 / 0.1 / 5e-3).
+    :param kwargs: any other keyword argument of the v4 env / ``MujocoEnv`` (``render_mode``, health ranges ...).
     """
 
+    #: The env family, whose novel-task reset noise is the default.
+    family: str
     gravity: float
     friction_scale: float
 
-    def _set_dynamics_knobs(self, gravity: float, friction_scale: float) -> None:
+    def __init__(
+        self,
+        gravity: float = NOVEL_GRAVITY,
+        friction_scale: float = NOVEL_FRICTION_SCALE,
+        forward_reward_weight: float = NOVEL_FORWARD_REWARD_WEIGHT,
+        ctrl_cost_weight: float = NOVEL_CTRL_COST_WEIGHT,
+        reset_noise_scale: float | None = None,
+        **kwargs: Any,
+    ) -> None:
         if not math.isfinite(gravity):
             raise ValueError(f"gravity must be finite, got {gravity}")
         if not (math.isfinite(friction_scale) and friction_scale >= 0.0):
             raise ValueError(f"friction_scale must be finite and non-negative, got {friction_scale}")
         self.gravity = float(gravity)
         self.friction_scale = float(friction_scale)
-
-    def _init_novel(
-        self,
-        gravity: float,
-        friction_scale: float,
-        forward_reward_weight: float,
-        ctrl_cost_weight: float,
-        reset_noise_scale: float,
-        kwargs: dict[str, Any],
-    ) -> None:
-        """The shared body of the novel envs' constructors: knobs, then the v4 env, then pickling."""
-        self._set_dynamics_knobs(gravity, friction_scale)
+        if reset_noise_scale is None:
+            reset_noise_scale = _NOVEL_RESET_NOISE_SCALE[self.family]
         # The v4 env's constructor, next in the MRO of the concrete classes (mypy only sees MujocoEnv here).
         super().__init__(  # type: ignore[call-arg]
             forward_reward_weight=forward_reward_weight,
@@ -131,75 +142,19 @@ class _NovelDynamicsMixin(MujocoEnv):
         return model, data
 
 
-class HopperNovelEnv(_NovelDynamicsMixin, HopperEnv):
-    """
-    ``Hopper-v4`` with the novel task's physics and reward weights (HiP3 paper, Appendix A.9).
+class HopperNovelEnv(NovelMujocoEnv, HopperEnv):
+    """``Hopper-v4`` with the novel task's physics and reward weights (Appendix A.9); arguments: :class:`NovelMujocoEnv`."""
 
-    :param gravity: z component of the gravity vector (m/s^2); Hopper-v4 has -9.81.
-    :param friction_scale: factor applied to every geom's friction coefficients (all three columns).
-    :param forward_reward_weight: weight of the forward velocity (m/s) in the reward; Hopper-v4 has 1.0.
-    :param ctrl_cost_weight: weight of ``sum(action**2)`` in the cost; Hopper-v4 has 1e-3.
-    :param reset_noise_scale: half-width of the uniform noise added to ``qpos`` and ``qvel`` at reset; Hopper-v4 has 5e-3.
-    :param kwargs: any other ``HopperEnv`` / ``MujocoEnv`` keyword argument (``render_mode``, health ranges ...).
-    """
-
-    def __init__(
-        self,
-        gravity: float = NOVEL_GRAVITY,
-        friction_scale: float = NOVEL_FRICTION_SCALE,
-        forward_reward_weight: float = NOVEL_FORWARD_REWARD_WEIGHT,
-        ctrl_cost_weight: float = NOVEL_CTRL_COST_WEIGHT,
-        reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["hopper"],
-        **kwargs: Any,
-    ) -> None:
-        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
+    family = "hopper"
 
 
-class HalfCheetahNovelEnv(_NovelDynamicsMixin, HalfCheetahEnv):
-    """
-    ``HalfCheetah-v4`` with the novel task's physics and reward weights (HiP3 paper, Appendix A.9).
+class HalfCheetahNovelEnv(NovelMujocoEnv, HalfCheetahEnv):
+    """``HalfCheetah-v4`` with the novel task's physics and reward weights; arguments: :class:`NovelMujocoEnv`."""
 
-    :param gravity: z component of the gravity vector (m/s^2); HalfCheetah-v4 has -9.81.
-    :param friction_scale: factor applied to every geom's friction coefficients (all three columns).
-    :param forward_reward_weight: weight of the forward velocity (m/s) in the reward; HalfCheetah-v4 has 1.0.
-    :param ctrl_cost_weight: weight of ``sum(action**2)`` in the cost; HalfCheetah-v4 has 0.1.
-    :param reset_noise_scale: half-width of the uniform ``qpos`` noise and std of the Gaussian ``qvel`` noise at reset;
-        HalfCheetah-v4 has 0.1.
-    :param kwargs: any other ``HalfCheetahEnv`` / ``MujocoEnv`` keyword argument.
-    """
-
-    def __init__(
-        self,
-        gravity: float = NOVEL_GRAVITY,
-        friction_scale: float = NOVEL_FRICTION_SCALE,
-        forward_reward_weight: float = NOVEL_FORWARD_REWARD_WEIGHT,
-        ctrl_cost_weight: float = NOVEL_CTRL_COST_WEIGHT,
-        reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["halfcheetah"],
-        **kwargs: Any,
-    ) -> None:
-        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
+    family = "halfcheetah"
 
 
-class Walker2dNovelEnv(_NovelDynamicsMixin, Walker2dEnv):
-    """
-    ``Walker2d-v4`` with the novel task's physics and reward weights (HiP3 paper, Appendix A.9).
+class Walker2dNovelEnv(NovelMujocoEnv, Walker2dEnv):
+    """``Walker2d-v4`` with the novel task's physics and reward weights; arguments: :class:`NovelMujocoEnv`."""
 
-    :param gravity: z component of the gravity vector (m/s^2); Walker2d-v4 has -9.81.
-    :param friction_scale: factor applied to every geom's friction coefficients (all three columns).
-    :param forward_reward_weight: weight of the forward velocity (m/s) in the reward; Walker2d-v4 has 1.0.
-    :param ctrl_cost_weight: weight of ``sum(action**2)`` in the cost; Walker2d-v4 has 1e-3.
-    :param reset_noise_scale: half-width of the uniform noise added to ``qpos`` and ``qvel`` at reset;
-        Walker2d-v4 has 5e-3.
-    :param kwargs: any other ``Walker2dEnv`` / ``MujocoEnv`` keyword argument.
-    """
-
-    def __init__(
-        self,
-        gravity: float = NOVEL_GRAVITY,
-        friction_scale: float = NOVEL_FRICTION_SCALE,
-        forward_reward_weight: float = NOVEL_FORWARD_REWARD_WEIGHT,
-        ctrl_cost_weight: float = NOVEL_CTRL_COST_WEIGHT,
-        reset_noise_scale: float = _NOVEL_RESET_NOISE_SCALE["walker2d"],
-        **kwargs: Any,
-    ) -> None:
-        self._init_novel(gravity, friction_scale, forward_reward_weight, ctrl_cost_weight, reset_noise_scale, kwargs)
+    family = "walker2d"

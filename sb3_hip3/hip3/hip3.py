@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from sb3_hip3.common.bandits import BaseBandit, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import atomic_path, write_text_atomically
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
@@ -381,8 +381,7 @@ class HiP3:
             self.ensemble.fit(dataset, progress_bar=self.verbose > 0, **self.model_fit_kwargs)
             self.ensemble.save(path)
         if not os.path.exists(fingerprint_path):
-            with atomic_path(fingerprint_path) as tmp:
-                tmp.write_text(json.dumps(fingerprint, indent=2))
+            write_text_atomically(fingerprint_path, json.dumps(fingerprint, indent=2))
 
     def _offline_jobs(self, vectors: np.ndarray, dataset: OfflineDataset) -> list[ReferenceVectorJob]:
         """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
@@ -457,8 +456,7 @@ class HiP3:
                         f"{job.job_dir} holds a job with other settings; use another run_dir (nothing there was changed)"
                     )
             return
-        with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(description, indent=2))
+        write_text_atomically(path, json.dumps(description, indent=2))
 
     def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
         """Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, with a progress bar over blocks."""

@@ -24,7 +24,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import save_atomically, write_text_atomically
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
@@ -101,11 +101,6 @@ def read_progress(job_dir: str) -> dict[str, Any]:
         return json.load(file)
 
 
-def _save_model_atomically(model: SAC, path: str) -> None:
-    with atomic_path(path) as tmp:
-        model.save(tmp)
-
-
 def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     """
     Run (or resume) one job to its end.
@@ -161,7 +156,7 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         model.dump_logs()
         if phase != "global":
             name = f"ref{job.index}-{phase}-{j}"
-            _save_model_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
+            save_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
             # The same start states and model noise for every snapshot (common random numbers): differences in
             # (J_r, J_u) come from the policies, not from the draw.
             eval_env.seed(None if seed is None else seed + 1)
@@ -181,10 +176,9 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         # so an interruption anywhere leaves a consistent (checkpoint, progress) pair and no block is trained twice.
         previous = progress.get("checkpoint")
         progress["checkpoint"] = f"checkpoint-{block + 1}.zip"
-        _save_model_atomically(model, os.path.join(job.job_dir, progress["checkpoint"]))
+        save_atomically(model, os.path.join(job.job_dir, progress["checkpoint"]))
         progress["blocks_done"] = block + 1
-        with atomic_path(os.path.join(job.job_dir, PROGRESS_FILE)) as tmp:
-            tmp.write_text(json.dumps(progress, indent=2))
+        write_text_atomically(os.path.join(job.job_dir, PROGRESS_FILE), json.dumps(progress, indent=2))
         if previous is not None:
             os.remove(os.path.join(job.job_dir, previous))
     return _records(job, progress)

@@ -7,7 +7,7 @@ from a gymnasium id, such as rl-zoo3 (``zoo_configs/train.py``)::
     env = gym.make("sb3_hip3/ModelEnv-v0", ensemble_path="ensemble.pt", dataset_path="hopper-random.npz",
                    env_id="Hopper-v4", horizon=5)
 
-Importing this module registers the id, so ``gym.make("sb3_hip3.envs.model_gym_env:sb3_hip3/ModelEnv-v0", ...)``
+Importing this module registers the id, so ``gym.make("sb3_hip3.dynamics.model_gym_env:sb3_hip3/ModelEnv-v0", ...)``
 also works in a process that has not imported ``sb3_hip3`` (e.g. a ``SubprocVecEnv`` worker).
 Code that holds an ensemble in memory should use ``ModelEnvVecEnv`` itself: it steps all rollouts in one batched
 forward pass, where a VecEnv of these envs makes one pass per env.

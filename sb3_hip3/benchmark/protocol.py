@@ -1,0 +1,75 @@
+"""
+What the benchmark runs (PROTOCOL.md): its methods, cells, tasks and HiP3 ablations, and the job, its unit of work.
+"""
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from sb3_hip3.common.families import env_family
+
+METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo", "ls_pool", "d3rlpy_calql", "d3rlpy_iql")
+#: External peers, run in their own virtual environment (sb3_hip3.peers); they need no world model.
+PEER_METHODS = ("d3rlpy_calql", "d3rlpy_iql")
+DEFAULT_METHODS = ("hip3", "sac", "mbpo", "mopo_mbpo")
+#: Methods that learn online from scratch and never read the dataset: their job in one cell is the same run as in any
+#: other cell of the env (same settings, task and seed), so it is computed once and the other cells copy its result
+#: (their ``done.json`` names it in ``same_as``).
+DATASET_FREE_METHODS = ("sac", "mbpo")
+#: The datasets x envs tracked first (PROTOCOL.md).
+TRACKED_CELLS = (
+    ("Hopper-v4", "random"),
+    ("Hopper-v4", "medium-replay"),
+    ("HalfCheetah-v4", "random"),
+    ("HalfCheetah-v4", "medium-replay"),
+)
+TASKS = ("same", "novel")
+FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
+#: Methods that start online from an offline policy, whose first online steps ``switch.csv`` follows.
+SWITCH_METHODS = ("hip3", "mopo_mbpo")
+#: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
+ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
+    # The preset's bandit_kwargs are LinUCB's (omega, its learning rate); the other bandits run with their defaults.
+    "bandit": {
+        "bandit=linucb": {"bandit": "linucb"},
+        **{
+            f"bandit={name}": {"bandit": name, "bandit_kwargs": "dict()"}
+            for name in ("best", "ucb", "ucb_tuned", "exp_weight")
+        },
+    },
+    "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
+    "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
+    "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
+    "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
+    "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
+    "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
+    # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
+    "ascent": {"ascent=mgda": {}, "ascent=unit": {"mosaic_kwargs": "dict(ascent_scale='unit')"}},
+    # mini's budget: 10,000 real steps, the decaying anchor released at half of it.
+    "anchor": {
+        "anchor=0": {"anchor_coef": 0.0},
+        "anchor=0.5": {"anchor_coef": 0.5},
+        "anchor=0.5 to 0 over 5000": {"anchor_coef": 0.5, "anchor_steps": 5000},
+    },
+    # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
+    # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
+    "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: ``kind`` is ``"dataset"``, ``"ensemble"``, ``"offline"`` or ``"online"``."""
+
+    kind: str
+    method: str
+    env_id: str
+    dataset: str
+    seed: int
+    task: str = ""
+    variant: str = ""
+    overrides: tuple[tuple[str, Any], ...] = field(default=())
+
+    @property
+    def name(self) -> str:
+        parts = [self.kind, self.method, env_family(self.env_id), self.dataset, self.task, self.variant, f"seed{self.seed}"]
+        return "-".join(part.replace(" ", "_").replace("=", "") for part in parts if part)

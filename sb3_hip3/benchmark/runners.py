@@ -1,0 +1,222 @@
+"""
+What each job does: make a dataset, fit an ensemble, run a method's offline stage or its online run, and
+:func:`execute`, which runs one job in a worker process and records its result.
+"""
+
+import contextlib
+import json
+import os
+import shutil
+import time
+import traceback
+from dataclasses import asdict
+from typing import Any
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
+from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
+from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
+from sb3_hip3.benchmark.protocol import PEER_METHODS, Job
+from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset_settings, settings_hash
+from sb3_hip3.benchmark.store import Layout, finished_twin, write_json
+from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
+from sb3_hip3.common.families import env_family
+from sb3_hip3.common.hyperparams import load_hyperparams
+from sb3_hip3.common.io import atomic_path, save_atomically
+from sb3_hip3.data import load_dataset, make_dataset
+from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+from sb3_hip3.envs import novel_env_id
+from sb3_hip3.hip3 import HiP3
+from sb3_hip3.hip3.diagnostics import pool_table
+from sb3_hip3.peers import run_d3rlpy
+
+#: Real same-task episodes per pool policy in ``pools.csv``.
+POOL_EPISODES = 5
+
+
+def _sac_kwargs(settings: dict[str, Any], seed: int, device: str) -> dict[str, Any]:
+    return {
+        "learning_rate": settings["learning_rate"],
+        "batch_size": settings["batch_size"],
+        "gamma": settings["gamma"],
+        "tau": settings["tau"],
+        "policy_kwargs": settings["policy_kwargs"],
+        "seed": seed,
+        "device": device,
+    }
+
+
+def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> HiP3:
+    """The HiP3 (or LS pool) of ``job``'s method with the preset's settings, its run folder ``job``'s offline artifacts."""
+    settings = preset_settings(job.env_id, preset, job.overrides)  # all of it: HiP3 and the LS pool read every key
+    settings.pop("n_timesteps")
+    run_dir = layout.offline_dir(job)
+    os.makedirs(os.path.join(run_dir, "model"), exist_ok=True)
+    shared_model = os.path.join(run_dir, "model", "ensemble.pt")
+    if not os.path.exists(shared_model):
+        # Atomically: an interrupted copy must not leave a truncated model that every later run would load.
+        with atomic_path(shared_model) as tmp:
+            shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), tmp)
+    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": device, "verbose": 0}
+    if job.method == "ls_pool":
+        # As many penalties as HiP3 has reference vectors in this preset: the same offline budget.
+        penalties = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"][: settings["n_reference_vectors"]]
+        settings.pop("n_reference_vectors")
+        return LinearScalarizationPool(job.env_id, penalties=penalties, **common, **settings)
+    return HiP3(job.env_id, **common, **settings)
+
+
+def run_dataset_job(job: Job, layout: Layout, preset: str, device: str) -> None:
+    sizes = {"smoke": 2_000, "mini": 100_000, "paper": 1_000_000}
+    size = None if job.dataset == "medium-replay" else sizes[preset]
+    cache = os.path.join(layout.root, "datasets", "cache")
+    make_dataset(job.env_id, job.dataset, size, seed=0, cache_dir=cache).save(layout.dataset_path(job.env_id, job.dataset))
+
+
+def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> None:
+    settings = preset_settings(job.env_id, preset)
+    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
+    env = gym.make(job.env_id)
+    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
+    ensemble = ProbabilisticEnsemble(
+        env.observation_space, env.action_space, seed=job.seed, device=device, **settings["ensemble_kwargs"]
+    )
+    ensemble.fit(dataset, **settings["model_fit_kwargs"])
+    ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
+
+
+def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]] | None:
+    """The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``)."""
+    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
+    if job.method in ("hip3", "ls_pool"):
+        hip3 = build_hip3(job, layout, preset, device).learn_offline(dataset)
+        assert hip3.pool is not None
+        seed = evaluation_seed(job.seed)
+        return pool_table(hip3.pool, job.env_id, n_episodes=POOL_EPISODES, seed=seed, algorithm=hip3.pool_algorithm)
+    # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
+    settings = method_settings(job, preset)
+    key = (env_family(job.env_id), job.dataset)
+    if key not in MOPO_CONFIGS:
+        raise ValueError(f"MOPO has no (horizon, penalty) for {key}: known are {sorted(MOPO_CONFIGS)}")
+    horizon, penalty = MOPO_CONFIGS[key]
+    ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
+    # The shared model, read with the uncertainty MOPO's lambdas were tuned for (the fit does not depend on it).
+    ensemble.uncertainty = MOPO_UNCERTAINTY
+    n_envs = settings["offline_rollout_batch_size"]
+    model_env = ModelEnvVecEnv(
+        ensemble, dataset.observations, env_id=job.env_id, horizon=horizon, n_envs=n_envs, seed=job.seed
+    )
+    # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
+    sac_kwargs = {**_sac_kwargs(settings, job.seed, device), "tau": settings["offline_tau"]}
+    mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **sac_kwargs)
+    mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
+    # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
+    mopo.learn(offline_updates(settings) * n_envs, log_interval=max(1, 4_000 // horizon))
+    save_atomically(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
+    return None
+
+
+def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]]:
+    settings = method_settings(job, preset)
+    task_env = job.env_id if job.task == "same" else novel_env_id(job.env_id)
+    log_dir = os.path.join(layout.job_dir(job), "logs")
+    if job.method in ("hip3", "ls_pool"):
+        hip3 = build_hip3(job, layout, preset, device)
+        hip3.learn_offline(load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id))
+        hip3.finetune(task_env, settings["n_timesteps"], log_dir=log_dir)
+        return hip3.evaluations
+    if job.method in PEER_METHODS:
+        return run_d3rlpy(
+            job.method.removeprefix("d3rlpy_"),
+            layout.dataset_path(job.env_id, job.dataset),
+            job.env_id,
+            task_env,
+            offline_steps=offline_updates(settings),
+            online_steps=settings["n_timesteps"],
+            eval_freq=settings["eval_freq"],
+            n_eval_episodes=settings["n_eval_episodes"],
+            seed=job.seed,
+            out_csv=os.path.join(layout.job_dir(job), "evaluations.csv"),
+            updates_per_step=settings["gradient_steps"],
+            hidden_sizes=settings["policy_kwargs"]["net_arch"],
+        )
+    env = Monitor(gym.make(task_env))
+    sac_kwargs = {**_sac_kwargs(settings, job.seed, device), "gradient_steps": settings["gradient_steps"]}
+    warmup = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    if job.method == "sac":
+        model: SAC = SAC("MlpPolicy", env, learning_starts=warmup, **sac_kwargs)
+    else:
+        mbpo_kwargs = {
+            "env_id": job.env_id,
+            "ensemble_kwargs": settings["ensemble_kwargs"],
+            "model_train_freq": settings["model_train_freq"],
+            "rollout_schedule": MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
+            "rollout_batch_size": settings["online_rollout_batch_size"],
+            "model_retain_epochs": settings["model_retain_epochs"],
+            "real_ratio": settings["real_ratio"],
+            "model_fit_kwargs": settings["model_fit_kwargs"],
+            **sac_kwargs,
+        }
+        if job.method == "mbpo":
+            model = MBPO("MlpPolicy", env, learning_starts=warmup, **mbpo_kwargs)
+        else:
+            offline_job = Job("offline", "mopo_mbpo", job.env_id, job.dataset, job.seed)
+            mopo = MOPO.load(os.path.join(layout.offline_dir(offline_job), "mopo.zip"), device=device)
+            ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
+            model = MBPO.from_offline(mopo, env, ensemble, learning_starts=0, **mbpo_kwargs)
+    model.set_logger(configure(log_dir, ["csv"]))
+    evaluation = EvaluationCallback(
+        Monitor(gym.make(task_env)),
+        job.env_id,
+        settings["eval_freq"],
+        settings["n_eval_episodes"],
+        eval_seed=evaluation_seed(job.seed),
+        switch_steps=SWITCH_STEPS if job.method == "mopo_mbpo" else (),
+    )
+    model.learn(settings["n_timesteps"], callback=evaluation)
+    return evaluation.records
+
+
+def execute(job: Job, layout: Layout, preset: str, device: str = "cpu") -> str:
+    """Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name."""
+    th.set_num_threads(1)
+    job_dir = layout.job_dir(job)
+    os.makedirs(job_dir, exist_ok=True)
+    # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
+    expected_hash = settings_hash(job, preset)
+    found = finished_twin(job, layout)
+    if found is not None:
+        twin, twin_dir = found
+        with open(os.path.join(twin_dir, "done.json")) as file:
+            result = json.load(file)
+        # A twin of this grid by its name, one of the preset's grid by its folder under the results root.
+        local = twin_dir == layout.job_dir(twin)
+        source = result.get("same_as", twin.name if local else os.path.relpath(twin_dir, os.path.dirname(layout.root)))
+        with open(os.path.join(job_dir, "log.txt"), "a") as log:
+            log.write(f"== {job.name}: the same settings as {source}, whose result is copied\n")
+        # No compute was spent here: the run's time stays with the job that ran it.
+        result.update(job=asdict(job), settings_hash=expected_hash, same_as=source, wall_s=0.0)
+        write_json(os.path.join(job_dir, "done.json"), result)
+        return job.name
+    start = time.perf_counter()
+    with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
+        try:
+            runner = {"dataset": run_dataset_job, "ensemble": run_ensemble_job, "offline": run_offline_job}.get(job.kind)
+            records = run_online_job(job, layout, preset, device) if runner is None else runner(job, layout, preset, device)
+        except Exception:
+            traceback.print_exc()
+            raise
+    result = {
+        "job": asdict(job),
+        "settings_hash": expected_hash,
+        "wall_s": time.perf_counter() - start,
+        "records": records or [],
+    }
+    write_json(os.path.join(job_dir, "done.json"), result)
+    return job.name

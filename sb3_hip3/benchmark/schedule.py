@@ -1,0 +1,181 @@
+"""
+The plan (the jobs of a benchmark or an ablation in dependency stages) and :func:`run_benchmark`, which runs the jobs
+not yet done on a local process pool and writes the report.
+"""
+
+import multiprocessing
+import os
+import tempfile
+from collections.abc import Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Any
+
+import pandas as pd
+from tqdm.auto import tqdm
+
+from sb3_hip3.benchmark.protocol import (
+    ABLATIONS,
+    DATASET_FREE_METHODS,
+    DEFAULT_METHODS,
+    METHODS,
+    PEER_METHODS,
+    TASKS,
+    TRACKED_CELLS,
+    Job,
+)
+from sb3_hip3.benchmark.report import collect_pools, collect_runs, collect_switch, write_report
+from sb3_hip3.benchmark.runners import execute
+from sb3_hip3.benchmark.settings import preset_settings
+from sb3_hip3.benchmark.store import Layout, is_done
+from sb3_hip3.hip3 import HiP3
+from sb3_hip3.peers import ensure_d3rlpy_venv
+
+
+def plan(
+    preset: str,
+    cells: Sequence[tuple[str, str]],
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    methods: Sequence[str],
+    ablation: str | None,
+    layout: Layout,
+    variant_names: Sequence[str] | None = None,
+) -> list[list[Job]]:
+    """
+    The jobs in dependency stages: datasets, ensembles, offline stages, online runs, and last the copies (the jobs of
+    :data:`DATASET_FREE_METHODS` whose twin in an earlier cell runs in the online stage). Each stage is parallel.
+
+    :param variant_names: the ablation's variants to run (default: all of them).
+    """
+    variants: list[tuple[str, str, dict[str, Any]]] = [(method, "", {}) for method in methods]
+    if ablation is not None:
+        chosen = ablation_variants(ablation, variant_names)
+        variants = [("hip3", name, overrides) for name, overrides in chosen.items()]
+    datasets, ensembles, offline, online, copies = [], [], [], [], []
+    computed: set[tuple[Any, ...]] = set()
+    needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)
+    needs_model = any(method not in (*DATASET_FREE_METHODS, *PEER_METHODS) for method, _, _ in variants)
+    for env_id, kind in cells:
+        if needs_data and not os.path.exists(layout.dataset_path(env_id, kind)):
+            datasets.append(Job("dataset", "", env_id, kind, 0))
+        for seed in seeds:
+            if needs_model:
+                ensembles.append(Job("ensemble", "", env_id, kind, seed))
+            offline_keys = set()
+            for method, variant, overrides in variants:
+                overrides_tuple = tuple(sorted(overrides.items()))
+                if method in ("hip3", "ls_pool", "mopo_mbpo"):
+                    candidate = Job("offline", method, env_id, kind, seed, variant=variant, overrides=overrides_tuple)
+                    key = layout.offline_dir(candidate)
+                    if key not in offline_keys:
+                        offline_keys.add(key)
+                        offline.append(candidate)
+                for task in tasks:
+                    job = Job("online", method, env_id, kind, seed, task, variant, overrides_tuple)
+                    twin_key = (method, env_id, seed, task, variant, overrides_tuple)
+                    if method in DATASET_FREE_METHODS and twin_key in computed:
+                        copies.append(job)
+                    else:
+                        computed.add(twin_key)
+                        online.append(job)
+    return [stage for stage in (datasets, ensembles, offline, online, copies) if stage]
+
+
+def ablation_variants(ablation: str, names: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """The variants of ``ablation`` named in ``names`` (all of them for ``None``), in the ablation's order."""
+    variants = ABLATIONS[ablation]
+    if names is None:
+        return dict(variants)
+    unknown = sorted(set(names) - set(variants))
+    if unknown:
+        raise ValueError(f"Ablation {ablation!r} has no variant {unknown}: its variants are {list(variants)}")
+    return {name: overrides for name, overrides in variants.items() if name in names}
+
+
+def check_ablation(
+    ablation: str, cells: Sequence[tuple[str, str]], preset: str, variant_names: Sequence[str] | None = None
+) -> None:
+    """
+    Build every variant's HiP3 for each env of ``cells`` (cheap: no training), so a variant the preset cannot run
+    (K = 10 from a 4-policy `smoke` pool, say) is refused before any job starts, not after the offline stage.
+    """
+    problems = []
+    # A run_dir of its own, or every HiP3 built here would leave an empty temporary folder behind.
+    with tempfile.TemporaryDirectory(prefix="hip3-check-") as run_dir:
+        for env_id in sorted({env_id for env_id, _ in cells}):
+            for name, overrides in ablation_variants(ablation, variant_names).items():
+                settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
+                settings.pop("n_timesteps")
+                try:
+                    HiP3(env_id, run_dir=run_dir, **settings)
+                except ValueError as error:
+                    problems.append(f"{name} on {env_id}: {error}")
+                if ablation == "bandit" and settings["n_online_policies"] == 1:
+                    problems.append(f"{name} on {env_id}: one online policy leaves the bandit nothing to choose")
+    if problems:
+        raise ValueError(f"Ablation {ablation!r} cannot run at preset {preset!r}:\n" + "\n".join(problems))
+
+
+def run_benchmark(
+    preset: str = "mini",
+    out_dir: str = "benchmarks/results",
+    data_dir: str | None = None,
+    cells: Sequence[tuple[str, str]] = TRACKED_CELLS,
+    tasks: Sequence[str] = TASKS,
+    seeds: Sequence[int] = (0, 1, 2),
+    methods: Sequence[str] = DEFAULT_METHODS,
+    ablation: str | None = None,
+    jobs: int = 2,
+    progress_bar: bool = True,
+    command: str | None = None,
+    variants: Sequence[str] | None = None,
+    device: str = "cpu",
+) -> pd.DataFrame:
+    """
+    Run (or resume) the benchmark and write ``runs.csv``, ``REPORT.md`` and the curves under ``<out_dir>/<preset>``.
+
+    :param command: the command line to quote in the report.
+    :param variants: with ``ablation``, the variants to run (default: all); the report covers every finished one.
+    :param device: PyTorch device of every job's networks (``"cpu"``: the protocol's one thread per job).
+    :return: the runs table (one row per evaluation of every finished online job).
+    """
+    unknown = set(methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"Unknown methods {sorted(unknown)}: expected some of {', '.join(METHODS)}")
+    if ablation is not None and ablation not in ABLATIONS:
+        raise ValueError(f"Unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
+    if variants is not None and ablation is None:
+        raise ValueError("variants selects among an ablation's variants: give the ablation too")
+    if ablation is not None:
+        check_ablation(ablation, cells, preset, variants)
+    root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
+    layout = Layout(root, data_dir, preset, results_root=out_dir)
+    if any(method in PEER_METHODS for method in methods):
+        # Built once here (minutes, a download), not inside the first peer job.
+        ensure_d3rlpy_venv()
+    stages = plan(preset, cells, tasks, seeds, methods, ablation, layout, variants)
+    todo = [[job for job in stage if not is_done(job, layout)] for stage in stages]
+    bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)
+    bar.update(sum(len(stage) for stage in stages) - sum(len(stage) for stage in todo))
+    failures: list[str] = []
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as executor:
+        for stage in todo:
+            futures: dict[Future, Job] = {executor.submit(execute, job, layout, preset, device): job for job in stage}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    bar.update(1)
+                    if future.exception() is not None:
+                        failures.append(
+                            f"{futures[future].name}: {future.exception()!r} (see {layout.job_dir(futures[future])}/log.txt)"
+                        )
+            if failures:
+                break
+    bar.close()
+    runs = collect_runs(layout)
+    write_report(layout, runs, preset, ablation, command, pools=collect_pools(layout), switch=collect_switch(layout))
+    if failures:
+        raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures))
+    return runs

@@ -1,0 +1,146 @@
+"""
+Where a benchmark keeps its files, and which of its jobs are finished with the settings of this checkout: ``done.json``
+per job (the records and the settings hash), shared artifacts per (dataset, seed), results found in the preset's
+other results folders.
+"""
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from typing import Any
+
+from sb3_hip3.benchmark.protocol import ABLATIONS, DATASET_FREE_METHODS, Job
+from sb3_hip3.benchmark.settings import ONLINE_ONLY_KEYS, job_settings, settings_hash
+from sb3_hip3.common.families import env_family
+from sb3_hip3.common.io import write_text_atomically
+from sb3_hip3.data import DATASET_KINDS
+
+
+@dataclass
+class Layout:
+    """Where a benchmark of preset ``preset`` keeps its files, all under ``root`` (``<out>/<preset>``)."""
+
+    root: str
+    data_dir: str | None
+    preset: str = "mini"
+    #: The folder holding this preset's grid (``<preset>``) and ablations (``<preset>-ablation-<a>``): an online job
+    #: finished in one of them with the same settings as a job here is that job's result (``K=3`` of the K ablation
+    #: is the grid's HiP3 when the preset's K is 3). None: look nowhere else.
+    results_root: str | None = None
+
+    def sibling_roots(self) -> list[tuple[str, str | None]]:
+        """The other results folders of this preset under ``results_root``, each with its ablation (None: the grid)."""
+        if self.results_root is None:
+            return []
+        roots: list[tuple[str, str | None]] = [(os.path.join(self.results_root, self.preset), None)]
+        roots += [(os.path.join(self.results_root, f"{self.preset}-ablation-{name}"), name) for name in ABLATIONS]
+        here = os.path.abspath(self.root)
+        return [(root, ablation) for root, ablation in roots if os.path.abspath(root) != here and os.path.isdir(root)]
+
+    def dataset_path(self, env_id: str, kind: str) -> str:
+        name = f"{env_family(env_id)}-{kind}.npz"
+        if self.data_dir is not None and os.path.exists(os.path.join(self.data_dir, name)):
+            return os.path.join(self.data_dir, name)
+        return os.path.join(self.root, "datasets", name)
+
+    def artifacts(self, env_id: str, kind: str, seed: int) -> str:
+        return os.path.join(self.root, "artifacts", f"{env_family(env_id)}-{kind}", f"seed{seed}")
+
+    def ensemble_path(self, env_id: str, kind: str, seed: int) -> str:
+        return os.path.join(self.artifacts(env_id, kind, seed), "ensemble.pt")
+
+    def offline_dir(self, job: Job) -> str:
+        """The offline artifacts of ``job``'s method, keyed by the offline settings (shared by its online jobs)."""
+        overrides = tuple((key, value) for key, value in job.overrides if key not in ONLINE_ONLY_KEYS)
+        offline_job = Job("offline", job.method, job.env_id, job.dataset, job.seed, overrides=overrides)
+        key = settings_hash(offline_job, self.preset)[:8]
+        return os.path.join(self.artifacts(job.env_id, job.dataset, job.seed), f"{job.method}-{key}")
+
+    def job_dir(self, job: Job) -> str:
+        return os.path.join(self.root, "jobs", job.name)
+
+
+def has_current_result(job: Job, layout: Layout) -> bool:
+    """Whether the job left ``done.json`` with the settings hash it would run with now: its records are reportable."""
+    path = os.path.join(layout.job_dir(job), "done.json")
+    if not os.path.exists(path):
+        return False
+    with open(path) as file:
+        try:
+            recorded = json.load(file).get("settings_hash")
+        except json.JSONDecodeError:
+            return False
+    return recorded == settings_hash(job, layout.preset)
+
+
+def is_done(job: Job, layout: Layout) -> bool:
+    """
+    A job is done when it has a current result (:func:`has_current_result`) and, for the jobs that make shared
+    artifacts, the artifact is still there (results folders are committed without their large artifacts: a later run
+    rebuilds those it needs).
+    """
+    if not has_current_result(job, layout):
+        return False
+    if job.kind == "dataset":
+        return os.path.exists(layout.dataset_path(job.env_id, job.dataset))
+    if job.kind == "ensemble":
+        return os.path.exists(layout.ensemble_path(job.env_id, job.dataset, job.seed))
+    if job.kind == "offline":
+        artifact = "mopo.zip" if job.method == "mopo_mbpo" else "pool.zip"
+        return os.path.exists(os.path.join(layout.offline_dir(job), artifact))
+    return True
+
+
+def write_json(path: str, content: Any) -> None:
+    """Write ``content`` as indented JSON to ``path``, atomically."""
+    write_text_atomically(path, json.dumps(content, indent=2))
+
+
+def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
+    """
+    A finished online job that computed what ``job`` would, and where its folder is, if any: for a
+    :data:`DATASET_FREE_METHODS` method the same job of another dataset; for HiP3 the job of the grid or of an
+    ablation variant of :meth:`Layout.sibling_roots` whose settings are ``job``'s (measured: the mini K ablation's
+    ``K=3`` reproduced the grid's HiP3 runs bit for bit).
+    """
+    if job.kind != "online":
+        return None
+    if job.method in DATASET_FREE_METHODS:
+        twins = (replace(job, dataset=kind) for kind in DATASET_KINDS if kind != job.dataset)
+        twin = next((twin for twin in twins if is_done(twin, layout)), None)
+        if twin is not None:
+            return twin, layout.job_dir(twin)
+    if job.method != "hip3":
+        return None
+    computes = _without_identity(job_settings(job, layout.preset))
+    for root, ablation in layout.sibling_roots():
+        sibling = Layout(root, layout.data_dir, layout.preset)
+        named = {"": {}} if ablation is None else ABLATIONS[ablation]
+        for variant, overrides in named.items():
+            twin = replace(job, variant=variant, overrides=tuple(sorted(overrides.items())))
+            if _without_identity(job_settings(twin, layout.preset)) == computes and is_done(twin, sibling):
+                return twin, sibling.job_dir(twin)
+    return None
+
+
+def _without_identity(settings: dict[str, Any]) -> dict[str, Any]:
+    """A job's settings less its name (the variant's label and overrides): what it computes."""
+    return {key: value for key, value in settings.items() if key != "job"}
+
+
+def finished_results(layout: Layout, kind: str) -> Iterator[dict[str, Any]]:
+    """The ``done.json`` of every finished job of ``kind`` run with this checkout's settings, by job name."""
+    jobs_dir = os.path.join(layout.root, "jobs")
+    for name in sorted(os.listdir(jobs_dir)) if os.path.isdir(jobs_dir) else []:
+        done = os.path.join(jobs_dir, name, "done.json")
+        if not os.path.exists(done):
+            continue
+        with open(done) as file:
+            result = json.load(file)
+        job = result["job"]
+        # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report; an
+        # offline job's records (its pool table) stay reportable when its artifact was not committed.
+        overrides = tuple((key, value) for key, value in job["overrides"])
+        if job["kind"] == kind and has_current_result(Job(**{**job, "overrides": overrides}), layout):
+            yield result
