@@ -12,7 +12,6 @@ selection heat map). ``sac`` and ``mbpo`` learn from the online env alone and ta
 """
 
 import argparse
-import functools
 import os
 import sys
 import time
@@ -29,17 +28,17 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
-from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
+from sb3_hip3.baselines import MOPO_CONFIGS
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
-from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
-from sb3_hip3.hip3 import HiP3
+from sb3_hip3.dynamics import ModelEnvVecEnv
 from sb3_hip3.hip3.scale import dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.recipes import fit_ensemble, learn_online, make_online_learner, make_pool_builder, train_mopo
 
 ALGOS = ("hip3", "mosaic", "sac", "mbpo", "mopo_mbpo", "ls_pool")
 #: Algorithms that learn from the online env alone; the others start from an offline dataset.
@@ -195,40 +194,42 @@ def _learn_online(
     from sb3_hip3.plots import plot_learning_curves
 
     online_env = args.online_env or args.env
-    model.set_logger(configure(log_folder or folder, _log_formats(args.verbose)))
-    evaluation = EvaluationCallback(
-        Monitor(gym.make(online_env)), online_env, eval_freq, n_eval_episodes, eval_seed=evaluation_seed(args.seed)
+    records = learn_online(
+        model,
+        online_env,
+        online_env,
+        n_timesteps,
+        eval_freq,
+        n_eval_episodes,
+        log_folder or folder,
+        _log_formats(args.verbose),
+        seed=args.seed,
+        progress_bar=args.verbose > 0,
     )
-    model.learn(n_timesteps, callback=evaluation, progress_bar=args.verbose > 0)
     model.save(os.path.join(folder, f"{args.algo}.zip"))
-    frame = write_evaluations(folder, online_env, evaluation.records)
+    frame = write_evaluations(folder, online_env, records)
     name = ALGO_NAMES[args.algo]
     plot_learning_curves({name: frame}, os.path.join(folder, "learning_curve.png"), title=f"{name} on {online_env}")
-    return evaluation.records
+    return records
 
 
-def train_hip3(
-    args: argparse.Namespace,
-    hyperparams: dict[str, Any],
-    folder: str,
-    dataset: OfflineDataset,
-    algorithm: type[HiP3] = HiP3,
-) -> list[dict]:
-    """HiP3, or a subclass with another offline learner (``LinearScalarizationPool``): offline pool, then online."""
+def train_hip3(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str, dataset: OfflineDataset) -> list[dict]:
+    """HiP3, or the linear-scalarization pool (HiP3 with SAC per penalty): offline pool, then online."""
     from sb3_hip3.plots import plot_bandit_heatmap, plot_learning_curves, plot_pareto_front
 
     name = ALGO_NAMES[args.algo]
     n_timesteps = hyperparams.pop("n_timesteps")
     hyperparams.pop("policy", None)
-    hip3 = algorithm(
+    hip3 = make_pool_builder(
+        args.algo,
         args.env,
+        hyperparams,
         run_dir=folder,
         n_jobs=args.n_jobs,
         log_formats=("csv", "tensorboard"),
         seed=args.seed,
         device=args.device,
         verbose=args.verbose,
-        **hyperparams,
     )
     start = time.perf_counter()
     hip3.learn_offline(dataset, progress_bar=args.verbose > 0)
@@ -239,7 +240,7 @@ def train_hip3(
     plot_pareto_front(
         hip3.normalized_pool_objectives(),
         os.path.join(folder, "pareto_front.png"),
-        reference_vectors=vectors if issubclass(algorithm.pool_algorithm, MOSAIC) else None,
+        reference_vectors=vectors if issubclass(hip3.pool_algorithm, MOSAIC) else None,
         title=f"{name} pool on {args.env} (model rollouts, normalized)",
         groups=[entry.info["reference_index"] for entry in hip3.pool],
     )
@@ -271,12 +272,8 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     ensemble_kwargs = hyperparams.pop("ensemble_kwargs", {})
     eval_freq = hyperparams.pop("eval_freq", 10_000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
-    env = gym.make(args.env)
-    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
-    ensemble = ProbabilisticEnsemble(
-        env.observation_space, env.action_space, seed=args.seed, device=args.device, **ensemble_kwargs
-    )
-    ensemble.fit(dataset, progress_bar=args.verbose > 0)
+    progress_bar = args.verbose > 0
+    ensemble = fit_ensemble(args.env, dataset, ensemble_kwargs, seed=args.seed, device=args.device, progress_bar=progress_bar)
     ensemble.save(os.path.join(folder, "ensemble.pt"))
     model_env = ModelEnvVecEnv(
         ensemble, dataset.observations, env_id=args.env, horizon=rollout_length, n_envs=rollout_batch_size, seed=args.seed
@@ -310,7 +307,9 @@ def train_sac(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str
     eval_freq = hyperparams.pop("eval_freq", 1000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
     env = Monitor(gym.make(args.online_env or args.env))
-    model = SAC(policy, env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
+    model = make_online_learner(
+        "sac", env, args.env, hyperparams, policy=policy, seed=args.seed, device=args.device, verbose=args.verbose
+    )
     return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
 
 
@@ -321,7 +320,9 @@ def train_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folder: st
     eval_freq = hyperparams.pop("eval_freq", 1000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
     env = Monitor(gym.make(args.online_env or args.env))
-    model = MBPO(policy, env, env_id=args.env, seed=args.seed, device=args.device, verbose=args.verbose, **hyperparams)
+    model = make_online_learner(
+        "mbpo", env, args.env, hyperparams, policy=policy, seed=args.seed, device=args.device, verbose=args.verbose
+    )
     return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
 
 
@@ -341,27 +342,35 @@ def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folde
     penalty_coef = hyperparams.pop("penalty_coef")
     offline_tau = hyperparams.pop("offline_tau", None)
     ensemble_kwargs = hyperparams.pop("ensemble_kwargs", {})
-    env = gym.make(args.env)
-    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
-    ensemble = ProbabilisticEnsemble(
-        env.observation_space, env.action_space, seed=args.seed, device=args.device, **ensemble_kwargs
-    )
-    ensemble.fit(dataset, progress_bar=args.verbose > 0, **hyperparams.get("model_fit_kwargs", {}))
+    common: dict[str, Any] = {"seed": args.seed, "device": args.device}
+    fit_kwargs = hyperparams.get("model_fit_kwargs", {})
+    ensemble = fit_ensemble(args.env, dataset, ensemble_kwargs, fit_kwargs, progress_bar=args.verbose > 0, **common)
     ensemble.save(os.path.join(folder, "ensemble.pt"))
-    model_env = ModelEnvVecEnv(
-        ensemble, dataset.observations, env_id=args.env, horizon=rollout_length, n_envs=rollout_batch_size, seed=args.seed
-    )
     sac_kwargs = {key: hyperparams[key] for key in MOPO_SAC_KEYS if key in hyperparams}
     if offline_tau is not None:
         sac_kwargs["tau"] = offline_tau
-    common = {"seed": args.seed, "device": args.device, "verbose": args.verbose}
-    mopo = MOPO(policy, model_env, penalty_coef=penalty_coef, **sac_kwargs, **common)
-    # As HiP3's offline jobs: no stdout tables (SB3 dumps every 4 of the many short model episodes), a progress bar.
-    mopo.set_logger(configure(os.path.join(folder, "offline"), ["csv", "tensorboard"]))
-    mopo.learn(offline_updates * rollout_batch_size, progress_bar=args.verbose > 0)
+    mopo = train_mopo(
+        ensemble,
+        dataset,
+        args.env,
+        rollout_length=rollout_length,
+        rollout_batch_size=rollout_batch_size,
+        penalty_coef=penalty_coef,
+        updates=offline_updates,
+        sac_kwargs=sac_kwargs,
+        # As HiP3's offline jobs: no stdout tables (SB3 dumps every 4 of the many short model episodes), a progress bar.
+        log_dir=os.path.join(folder, "offline"),
+        log_formats=("csv", "tensorboard"),
+        policy=policy,
+        verbose=args.verbose,
+        progress_bar=args.verbose > 0,
+        **common,
+    )
     mopo.save(os.path.join(folder, "mopo.zip"))
     online_env = Monitor(gym.make(args.online_env or args.env))
-    model = MBPO.from_offline(mopo, online_env, ensemble, env_id=args.env, **hyperparams, **common)
+    model = make_online_learner(
+        "mopo_mbpo", online_env, args.env, hyperparams, offline=(mopo, ensemble), verbose=args.verbose, **common
+    )
     return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes, os.path.join(folder, "online"))
 
 
@@ -403,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
             "hip3": train_hip3,
             "mosaic": train_mosaic,
             "mopo_mbpo": train_mopo_mbpo,
-            "ls_pool": functools.partial(train_hip3, algorithm=LinearScalarizationPool),
+            "ls_pool": train_hip3,
         }
         records = trainers[args.algo](args, hyperparams, folder, dataset)
     final = records[-1]

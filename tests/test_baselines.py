@@ -217,8 +217,33 @@ def test_pretrained_model_fills_the_model_buffer_before_its_first_update():
     offline = SAC("MlpPolicy", DummyVecEnv([PointMassEnv]), policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")
     fine_tuned = MBPO.from_offline(offline, DummyVecEnv([PointMassEnv]), ensemble, termination_fn=never_terminates)
     assert fine_tuned.initial_rollout_states == INITIAL_ROLLOUT_STATES
-    # The offline weights were trained in the offline normalizer's input space: online refits keep it.
-    assert fine_tuned.model_fit_kwargs["refit_normalizer"] is False
+
+
+def test_mbpo_from_offline_refits_the_model_in_the_offline_input_space():
+    data = point_mass_dataset(1000, seed=0)
+    env = PointMassEnv()
+    means = {}
+    for start in ("offline", "scratch"):
+        ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+        # Offline data of another range than the online steps, so a refit normalizer would move.
+        ensemble.fit({key: value * 0.25 for key, value in data.items()}, max_epochs=2)
+        offline_mean, offline_mse = ensemble.input_mean.clone(), ensemble.holdout_mse.copy()
+        kwargs = {"termination_fn": never_terminates, "model_train_freq": 50, "rollout_batch_size": 20,
+                  "model_fit_kwargs": {"max_epochs": 1}, "learning_starts": 0, "seed": 0, "device": "cpu"}  # fmt: skip
+        if start == "offline":
+            offline = SAC("MlpPolicy", DummyVecEnv([PointMassEnv]), policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")
+            model = MBPO.from_offline(offline, DummyVecEnv([PointMassEnv]), ensemble, **kwargs)
+        else:
+            model = MBPO(
+                "MlpPolicy", DummyVecEnv([PointMassEnv]), ensemble=ensemble, policy_kwargs={"net_arch": [32, 32]}, **kwargs
+            )
+        model.learn(60)
+        # The model was refit on the online steps (step 50) ...
+        assert not np.array_equal(ensemble.holdout_mse, offline_mse)
+        means[start] = (offline_mean, ensemble.input_mean)
+    # ... in the offline normalizer's space, where its warm-started weights were trained; from scratch it re-standardizes.
+    torch.testing.assert_close(means["offline"][1], means["offline"][0])
+    assert not torch.allclose(means["scratch"][1], means["scratch"][0])
 
 
 def test_mbpo_load_keeps_the_fitted_normalizer_for_the_next_fit(tmp_path):

@@ -80,6 +80,24 @@ def test_pool_zip_round_trip_gives_the_same_actions(offline_hip3, tmp_path, hopp
         assert isinstance(copy.load_model("cpu"), MOSAIC)
 
 
+def test_a_pool_built_from_models_acts_as_they_do_after_a_round_trip(offline_hip3, tmp_path, hopper_dataset):
+    models = [entry.load_model("cpu") for entry in offline_hip3.pool.entries[:2]]
+    pool = ParetoPool()
+    for step, (model, objectives) in enumerate(zip(models, [(0.2, 0.9), (0.7, 0.4)])):
+        pool.add(model, objectives, reference_vector=objectives, step=step, info={"source": "test"})
+    path = tmp_path / "built.zip"
+    pool.save(path)
+    loaded = ParetoPool.load(path)
+    assert loaded.names == ["policy-0", "policy-1"] and loaded.non_dominated() == [0, 1]
+    observations = hopper_dataset.observations[:16]
+    for model, entry in zip(models, loaded):
+        expected = model.predict(observations, deterministic=True)[0]
+        np.testing.assert_array_equal(entry.load_model("cpu").predict(observations, deterministic=True)[0], expected)
+        assert entry.info == {"source": "test"}
+    with pytest.raises(ValueError, match="two finite objectives"):
+        pool.add(models[0], (0.1, float("nan")), reference_vector=(0.5, 0.5), step=2)
+
+
 def test_corrupted_pool_zip_is_a_clear_error(offline_hip3, tmp_path):
     path = tmp_path / "pool.zip"
     offline_hip3.pool.save(path)
@@ -216,7 +234,9 @@ def test_bad_inputs(tmp_path, offline_hip3):
 
 def test_pool_metrics_are_logged_under_morl_baselines_keys(offline_hip3):
     metrics = offline_hip3.pool.metrics(reference_point=offline_hip3.pool.objectives.min(axis=0) - 1.0)
-    assert metrics["cardinality"] == len(offline_hip3.pool.non_dominated())
+    points = offline_hip3.pool.objectives
+    dominated = [any((other >= point).all() and (other > point).any() for other in points) for point in points]
+    assert metrics["cardinality"] == len(points) - sum(dominated) >= 1
     assert metrics["hypervolume"] > 0
     logged = pd.read_csv(os.path.join(offline_hip3.run_dir, "offline", "progress.csv"))
     assert {"eval/hypervolume", "eval/eum", "eval/cardinality"} <= set(logged.columns)

@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 import torch as th
@@ -183,12 +185,32 @@ def test_reference_vectors_give_policies_in_the_right_order(ascent_gram, ascent_
         np.testing.assert_allclose(j, [(a + 1) / 2, np.exp(-(a + 1))], atol=0.05)
 
 
-def test_logger_keys():
-    model = make_mosaic()
+@pytest.mark.parametrize("constraint_threshold", [1.0, -1.0])
+def test_logged_step_is_the_stage_algorithm_2_prescribes(constraint_threshold):
+    # Psi < 1 always, so a threshold of 1 keeps MOSAIC in the correction stage and -1 in the ascent stage.
+    model = make_mosaic(constraint_threshold=constraint_threshold)
     model.learn(200)
-    keys = ("stage", "psi", "beta_r", "beta_u", "beta_psi", "weight_r", "weight_u", "J_r", "J_u", "critic_loss", "ent_coef")
-    for key in keys:
-        assert np.isfinite(model.logger.name_to_value[f"train/{key}"]), key
+    logged = {key.removeprefix("train/"): value for key, value in model.logger.name_to_value.items()}
+    # One gradient step per train call: the logged values are the last step's.
+    assert logged["stage"] == (0.0 if constraint_threshold == 1.0 else 1.0)
+    assert -1.0 <= logged["psi"] <= 1.0 and logged["ent_coef"] > 0 and logged["critic_loss"] >= 0
+    beta = np.array([logged["beta_r"], logged["beta_u"], logged["beta_psi"]])
+    weights = np.array([logged["weight_r"], logged["weight_u"]])
+    if logged["stage"] == 0.0:
+        # The correction stage climbs one objective with weight one: the one behind the reference vector.
+        assert sorted(weights.tolist()) == [0.0, 1.0] and beta[2] == 0.0
+    else:
+        # Frank-Wolfe's weights lie on the simplex over (J_r, J_u, Psi).
+        assert (beta >= -1e-9).all() and beta.sum() == pytest.approx(1.0)
+    j = model.estimate_objectives(np.zeros((1, 1), dtype=np.float32))
+    assert (logged["J_r"], logged["J_u"]) == pytest.approx(tuple(j), abs=0.2)
+
+
+def test_tensorboard_runs_are_named_mosaic(tmp_path):
+    pytest.importorskip("tensorboard")
+    model = make_mosaic(tensorboard_log=str(tmp_path))
+    model.learn(100)
+    assert sorted(os.listdir(tmp_path)) == ["MOSAIC_1"]
 
 
 def test_estimated_objective_scale_follows_the_buffer():

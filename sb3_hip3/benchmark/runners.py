@@ -14,41 +14,33 @@ from typing import Any
 
 import gymnasium as gym
 import torch as th
-from stable_baselines3 import SAC
-from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.baselines import MBPO, MOPO, MOPO_CONFIGS, LinearScalarizationPool
+from sb3_hip3.baselines import MOPO, MOPO_CONFIGS
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
 from sb3_hip3.benchmark.protocol import PEER_METHODS, Job
 from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset_settings, settings_hash
 from sb3_hip3.benchmark.store import Layout, finished_twin, write_json
-from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
+from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.hyperparams import load_hyperparams
 from sb3_hip3.common.io import atomic_path, save_atomically
 from sb3_hip3.data import load_dataset, make_dataset
-from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
+from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.hip3.diagnostics import pool_table
 from sb3_hip3.peers import run_d3rlpy
+from sb3_hip3.recipes import fit_ensemble, learn_online, make_online_learner, make_pool_builder, train_mopo
 
 #: Real same-task episodes per pool policy in ``pools.csv``.
 POOL_EPISODES = 5
 
 
-def _sac_kwargs(settings: dict[str, Any], seed: int, device: str) -> dict[str, Any]:
-    return {
-        "learning_rate": settings["learning_rate"],
-        "batch_size": settings["batch_size"],
-        "gamma": settings["gamma"],
-        "tau": settings["tau"],
-        "policy_kwargs": settings["policy_kwargs"],
-        "seed": seed,
-        "device": device,
-    }
+def _sac_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
+    """The SAC settings of HiP3's preset every SAC-based method is given."""
+    return {key: settings[key] for key in ("learning_rate", "batch_size", "gamma", "tau", "policy_kwargs")}
 
 
 def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> HiP3:
@@ -62,13 +54,12 @@ def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> Hi
         # Atomically: an interrupted copy must not leave a truncated model that every later run would load.
         with atomic_path(shared_model) as tmp:
             shutil.copyfile(layout.ensemble_path(job.env_id, job.dataset, job.seed), tmp)
-    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": device, "verbose": 0}
     if job.method == "ls_pool":
         # As many penalties as HiP3 has reference vectors in this preset: the same offline budget.
-        penalties = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"][: settings["n_reference_vectors"]]
-        settings.pop("n_reference_vectors")
-        return LinearScalarizationPool(job.env_id, penalties=penalties, **common, **settings)
-    return HiP3(job.env_id, **common, **settings)
+        penalties = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
+        settings["penalties"] = penalties[: settings.pop("n_reference_vectors")]
+    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": device, "verbose": 0}
+    return make_pool_builder(job.method, job.env_id, settings, **common)
 
 
 def run_dataset_job(job: Job, layout: Layout, preset: str, device: str) -> None:
@@ -81,12 +72,9 @@ def run_dataset_job(job: Job, layout: Layout, preset: str, device: str) -> None:
 def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> None:
     settings = preset_settings(job.env_id, preset)
     dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
-    env = gym.make(job.env_id)
-    assert isinstance(env.observation_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box)
-    ensemble = ProbabilisticEnsemble(
-        env.observation_space, env.action_space, seed=job.seed, device=device, **settings["ensemble_kwargs"]
+    ensemble = fit_ensemble(
+        job.env_id, dataset, settings["ensemble_kwargs"], settings["model_fit_kwargs"], seed=job.seed, device=device
     )
-    ensemble.fit(dataset, **settings["model_fit_kwargs"])
     ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
 
 
@@ -107,16 +95,22 @@ def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[
     ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
     # The shared model, read with the uncertainty MOPO's lambdas were tuned for (the fit does not depend on it).
     ensemble.uncertainty = MOPO_UNCERTAINTY
-    n_envs = settings["offline_rollout_batch_size"]
-    model_env = ModelEnvVecEnv(
-        ensemble, dataset.observations, env_id=job.env_id, horizon=horizon, n_envs=n_envs, seed=job.seed
+    mopo = train_mopo(
+        ensemble,
+        dataset,
+        job.env_id,
+        rollout_length=horizon,
+        rollout_batch_size=settings["offline_rollout_batch_size"],
+        penalty_coef=penalty,
+        updates=offline_updates(settings),
+        # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
+        sac_kwargs={**_sac_kwargs(settings), "tau": settings["offline_tau"]},
+        log_dir=os.path.join(layout.offline_dir(job), "logs"),
+        seed=job.seed,
+        device=device,
+        # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
+        log_interval=max(1, 4_000 // horizon),
     )
-    # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
-    sac_kwargs = {**_sac_kwargs(settings, job.seed, device), "tau": settings["offline_tau"]}
-    mopo = MOPO("MlpPolicy", model_env, penalty_coef=penalty, **sac_kwargs)
-    mopo.set_logger(configure(os.path.join(layout.offline_dir(job), "logs"), ["csv"]))
-    # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
-    mopo.learn(offline_updates(settings) * n_envs, log_interval=max(1, 4_000 // horizon))
     save_atomically(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
     return None
 
@@ -146,40 +140,40 @@ def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[d
             hidden_sizes=settings["policy_kwargs"]["net_arch"],
         )
     env = Monitor(gym.make(task_env))
-    sac_kwargs = {**_sac_kwargs(settings, job.seed, device), "gradient_steps": settings["gradient_steps"]}
-    warmup = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    hyperparams = {**_sac_kwargs(settings), "gradient_steps": settings["gradient_steps"]}
+    offline = None
     if job.method == "sac":
-        model: SAC = SAC("MlpPolicy", env, learning_starts=warmup, **sac_kwargs)
+        hyperparams["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
     else:
-        mbpo_kwargs = {
-            "env_id": job.env_id,
-            "ensemble_kwargs": settings["ensemble_kwargs"],
-            "model_train_freq": settings["model_train_freq"],
-            "rollout_schedule": MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
-            "rollout_batch_size": settings["online_rollout_batch_size"],
-            "model_retain_epochs": settings["model_retain_epochs"],
-            "real_ratio": settings["real_ratio"],
-            "model_fit_kwargs": settings["model_fit_kwargs"],
-            **sac_kwargs,
-        }
+        hyperparams.update(
+            ensemble_kwargs=settings["ensemble_kwargs"],
+            model_train_freq=settings["model_train_freq"],
+            rollout_schedule=MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
+            rollout_batch_size=settings["online_rollout_batch_size"],
+            model_retain_epochs=settings["model_retain_epochs"],
+            real_ratio=settings["real_ratio"],
+            model_fit_kwargs=settings["model_fit_kwargs"],
+        )
         if job.method == "mbpo":
-            model = MBPO("MlpPolicy", env, learning_starts=warmup, **mbpo_kwargs)
+            hyperparams["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
         else:
             offline_job = Job("offline", "mopo_mbpo", job.env_id, job.dataset, job.seed)
             mopo = MOPO.load(os.path.join(layout.offline_dir(offline_job), "mopo.zip"), device=device)
             ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
-            model = MBPO.from_offline(mopo, env, ensemble, learning_starts=0, **mbpo_kwargs)
-    model.set_logger(configure(log_dir, ["csv"]))
-    evaluation = EvaluationCallback(
-        Monitor(gym.make(task_env)),
+            offline = (mopo, ensemble)
+            hyperparams["learning_starts"] = 0
+    model = make_online_learner(job.method, env, job.env_id, hyperparams, offline=offline, seed=job.seed, device=device)
+    return learn_online(
+        model,
+        task_env,
         job.env_id,
+        settings["n_timesteps"],
         settings["eval_freq"],
         settings["n_eval_episodes"],
-        eval_seed=evaluation_seed(job.seed),
+        log_dir,
+        seed=job.seed,
         switch_steps=SWITCH_STEPS if job.method == "mopo_mbpo" else (),
     )
-    model.learn(settings["n_timesteps"], callback=evaluation)
-    return evaluation.records
 
 
 def execute(job: Job, layout: Layout, preset: str, device: str = "cpu") -> str:

@@ -27,8 +27,8 @@ from sb3_hip3.benchmark.report import collect_pools, collect_runs, collect_switc
 from sb3_hip3.benchmark.runners import execute
 from sb3_hip3.benchmark.settings import preset_settings
 from sb3_hip3.benchmark.store import Layout, is_done
-from sb3_hip3.hip3 import HiP3
 from sb3_hip3.peers import ensure_d3rlpy_venv
+from sb3_hip3.recipes import make_pool_builder
 
 
 def plan(
@@ -107,7 +107,7 @@ def check_ablation(
                 settings = preset_settings(env_id, preset, tuple(sorted(overrides.items())))
                 settings.pop("n_timesteps")
                 try:
-                    HiP3(env_id, run_dir=run_dir, **settings)
+                    make_pool_builder("hip3", env_id, settings, run_dir=run_dir)
                 except ValueError as error:
                     problems.append(f"{name} on {env_id}: {error}")
                 if ablation == "bandit" and settings["n_online_policies"] == 1:

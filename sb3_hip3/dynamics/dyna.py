@@ -30,6 +30,10 @@ ActionFn = Callable[[np.ndarray], np.ndarray]
 
 #: Real states after which a Dyna loop with an offline-fitted model makes its first rollouts (``initial_rollout_states``).
 INITIAL_ROLLOUT_STATES = 250
+#: D_E's size below which the model is neither refit nor rolled out: its fit holds out part of the transitions.
+MIN_REAL_TRANSITIONS = 2
+#: Real steps per epoch, the unit of MBPO's rollout schedule and of D_M's retention (MBPO's 1000).
+EPOCH_LENGTH = 1000
 
 
 class ModelReplayBuffer:
@@ -183,7 +187,7 @@ class DynaCallback(BaseCallback):
     """
     The Dyna loop as an SB3 callback for an off-policy learner whose replay buffer is a :class:`MixedReplayBuffer`.
 
-    Every ``model_train_freq`` calls (real steps) it retrains the ensemble on D_E (unless ``train_model=False``) and
+    Every ``model_train_freq`` calls (real steps) it retrains the ensemble on D_E and
     runs ``rollout_batch_size`` model rollouts of ``rollout_length`` steps from D_E's states into D_M. A rollout that
     terminates early restarts from a fresh D_E state for the remaining steps (the model env auto-resets), so every
     step adds a full batch; MBPO instead drops terminated rollouts, which gives fewer, longer-horizon transitions.
@@ -194,15 +198,12 @@ class DynaCallback(BaseCallback):
     :param model_train_freq: S_M, real steps between model updates and rollouts.
     :param rollout_length: k, steps per model rollout (its largest value when ``rollout_schedule`` is given).
     :param rollout_schedule: MBPO's ``(min_epoch, max_epoch, min_length, max_length)``: k grows linearly from
-        ``min_length`` to ``max_length`` between those epochs (of ``epoch_length`` real steps); ``None`` keeps k fixed.
+        ``min_length`` to ``max_length`` between those epochs (of :data:`EPOCH_LENGTH` real steps); ``None`` keeps k fixed.
     :param rollout_batch_size: rollouts per update (the model env's n_envs).
-    :param model_retain_epochs: D_M keeps the rollouts of this many epochs of ``epoch_length`` real steps.
-    :param epoch_length: real steps per epoch (MBPO: 1000).
+    :param model_retain_epochs: D_M keeps the rollouts of this many epochs of :data:`EPOCH_LENGTH` real steps.
     :param action_fn: who acts in the rollouts; ``None`` = the learner's own stochastic policy.
     :param reward_fn: the model env's reward (``None``: r_hat; MOPO passes ``r_hat - lambda u``).
-    :param train_model: retrain the ensemble on D_E (HiP3 and MBPO do, a frozen-model variant does not).
     :param fit_kwargs: keyword arguments of :meth:`ProbabilisticEnsemble.fit` for the retraining (e.g. ``max_epochs``).
-    :param min_real_transitions: no model update before D_E holds this many transitions.
     :param initial_rollout_states: fill D_M, without retraining, as soon as D_E holds this many states instead of
         waiting ``model_train_freq`` steps with all-real batches (whichever comes first); for a model already fitted
         offline (HiP3, MOPO + MBPO). ``None`` (MBPO from scratch): the first rollouts follow the first model update.
@@ -219,12 +220,9 @@ class DynaCallback(BaseCallback):
         rollout_batch_size: int = 50_000,
         rollout_schedule: tuple[int, int, int, int] | None = None,
         model_retain_epochs: int = 5,
-        epoch_length: int = 1000,
         action_fn: ActionFn | None = None,
         reward_fn: RewardFn | None = None,
-        train_model: bool = True,
         fit_kwargs: dict[str, Any] | None = None,
-        min_real_transitions: int = 2,
         initial_rollout_states: int | None = None,
         seed: int | None = None,
         verbose: int = 0,
@@ -239,12 +237,9 @@ class DynaCallback(BaseCallback):
         self.rollout_length = rollout_length
         self.rollout_batch_size = rollout_batch_size
         self.rollout_schedule = rollout_schedule
-        self.epoch_length = epoch_length
         self.action_fn = action_fn
         self.reward_fn = reward_fn
-        self.train_model = train_model
         self.fit_kwargs = dict(fit_kwargs or {})
-        self.min_real_transitions = min_real_transitions
         self.initial_rollout_states = initial_rollout_states
         self.seed = seed
         self.model_retain_epochs = model_retain_epochs
@@ -281,7 +276,7 @@ class DynaCallback(BaseCallback):
 
     def retained_transitions(self, rollout_length: int) -> int:
         """D_M's size at rollout length k: ``model_retain_epochs`` epochs of rollouts (MBPO's pool size)."""
-        rollouts_per_epoch = max(1, self.epoch_length // self.model_train_freq)
+        rollouts_per_epoch = max(1, EPOCH_LENGTH // self.model_train_freq)
         return self.rollout_batch_size * rollout_length * self.model_retain_epochs * rollouts_per_epoch
 
     def current_rollout_length(self) -> int:
@@ -289,7 +284,7 @@ class DynaCallback(BaseCallback):
         if self.rollout_schedule is None:
             return self.rollout_length
         min_epoch, max_epoch, min_length, max_length = self.rollout_schedule
-        epoch = self.num_timesteps / self.epoch_length
+        epoch = self.num_timesteps / EPOCH_LENGTH
         fraction = np.clip((epoch - min_epoch) / max(max_epoch - min_epoch, 1), 0.0, 1.0)
         return int(np.rint(min_length + fraction * (max_length - min_length)))
 
@@ -305,7 +300,7 @@ class DynaCallback(BaseCallback):
         assert self.model_buffer is not None
         if self.initial_rollout_states is None or self.model_buffer.size() > 0:
             return
-        if self.real_buffer.size() >= max(self.initial_rollout_states, self.min_real_transitions):
+        if self.real_buffer.size() >= max(self.initial_rollout_states, MIN_REAL_TRANSITIONS):
             self.rollout()
 
     def real_step(self, step: int) -> None:
@@ -314,17 +309,17 @@ class DynaCallback(BaseCallback):
         D_E and refill D_M (HiP3 Alg. 1 lines 18-21); between them, the initial rollout as soon as it is due.
         """
         self.num_timesteps = step
-        if self.real_buffer.size() < self.min_real_transitions:
+        if self.real_buffer.size() < MIN_REAL_TRANSITIONS:
             return
         if step % self.model_train_freq != 0:
             self.initial_rollout()
             return
-        if self.train_model:
-            metrics = self.ensemble.fit(self.real_buffer.transitions(), **self.fit_kwargs)
-            for key in ("holdout_mse", "epochs"):
-                self.logger.record(f"model/{key}", metrics[key])
+        metrics = self.ensemble.fit(self.real_buffer.transitions(), **self.fit_kwargs)
+        for key in ("holdout_mse", "epochs"):
+            self.logger.record(f"model/{key}", metrics[key])
         self.rollout()
         self.n_model_updates += 1
+        self.logger.record("model/n_updates", self.n_model_updates)
 
     def _on_step(self) -> bool:
         self.real_step(self.num_timesteps)
