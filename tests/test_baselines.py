@@ -1,3 +1,6 @@
+import dataclasses
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,6 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_hip3.baselines import MBPO, MOPO, LinearScalarizationPool
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, ModelReplayBuffer
+from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, same_job
 
 SMALL_ENSEMBLE = {"n_models": 3, "n_elites": 2, "hidden_sizes": (32, 32), "device": "cpu"}
 
@@ -179,6 +183,28 @@ def test_linear_scalarization_pool(tmp_path):
     assert loaded.penalties == (0.0, 2.0)
     observations = dataset.observations[:10]
     np.testing.assert_array_equal(loaded.predict(observations)[0], pool.predict(observations)[0])
+    # Each job records the learner it trained and the reward it trained on.
+    with open(tmp_path / "run" / "offline" / "ref1" / "job.json") as file:
+        recorded = json.load(file)
+    assert recorded["algorithm"] == "stable_baselines3.sac.sac.SAC"
+    assert recorded["reward_fn"] == "UncertaintyPenalty(penalty_coef=2.0)"
+    assert "reference_vector" not in recorded["mosaic_kwargs"] and "kappa" not in recorded["mosaic_kwargs"]
+
+
+def test_a_job_description_of_an_earlier_version_is_the_same_job():
+    job = ReferenceVectorJob(
+        index=0, reference_vector=(0.9, 0.1), plus=(0.95, 0.05), minus=(0.85, 0.15), job_dir="a", ensemble_path="m.pt",
+        start_states_path="s.npy", env_id="Hopper-v4", n_global_blocks=2, n_local_blocks=1, block_steps=10,
+        rollout_length=5, rollout_batch_size=4, n_model_eval_rollouts=4, model_eval_horizon=5, seed=0,
+    )  # fmt: skip
+    description = job_to_dict(job)
+    # MOSAIC's defaults leave the new fields out; the LS pool's old flag, null on every MOSAIC job, is that same job.
+    assert not {"algorithm", "reward_fn", "penalty_coef", "job_dir"} & set(description)
+    assert same_job({**description, "penalty_coef": None}, description)
+    assert not same_job({**description, "penalty_coef": 0.5}, description)
+    assert not same_job({**description, "block_steps": 20}, description)
+    # Where the job ran is not part of it.
+    assert job_to_dict(dataclasses.replace(job, job_dir="b", device="cuda")) == description
 
 
 def test_model_buffer_samples_only_its_retained_window():

@@ -3,6 +3,7 @@ The learned world model as an SB3 ``VecEnv``: SB3's off-policy loop on it *is* t
 """
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -210,11 +211,12 @@ class ModelEnvVecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
+@dataclass(frozen=True)
 class UncertaintyPenalty:
     """MOPO's reward ``r_hat - lambda u`` as a :class:`ModelEnvVecEnv` ``reward_fn`` (a class, so it pickles)."""
 
-    def __init__(self, penalty_coef: float) -> None:
-        self.penalty_coef = penalty_coef
+    #: lambda, reward units per unit of u.
+    penalty_coef: float
 
     def __call__(
         self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, uncertainty: np.ndarray

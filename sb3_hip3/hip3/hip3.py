@@ -35,7 +35,7 @@ from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedRe
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
 from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
-from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job
+from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job, same_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
 from sb3_hip3.hip3.scale import dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
@@ -429,18 +429,20 @@ class HiP3:
                 rollout_batch_size=self.offline_rollout_batch_size,
                 n_model_eval_rollouts=self.n_model_eval_rollouts,
                 model_eval_horizon=self.model_eval_horizon,
-                mosaic_kwargs=mosaic_kwargs,
                 log_formats=self.log_formats,
                 seed=None if self.seed is None else self.seed + 1000 * (i + 1),
                 device=self.device,
-                **self._job_overrides(i),
+                **{"mosaic_kwargs": mosaic_kwargs, **self._job_overrides(i, mosaic_kwargs)},
             )
             self._claim_job_dir(job)
             jobs.append(job)
         return jobs
 
-    def _job_overrides(self, index: int) -> dict[str, Any]:
-        """Extra :class:`ReferenceVectorJob` fields for job ``index`` (none for HiP3; baselines change the learner)."""
+    def _job_overrides(self, index: int, learner_kwargs: dict[str, Any]) -> dict[str, Any]:
+        """
+        :class:`ReferenceVectorJob` fields of job ``index`` other than HiP3's: none for HiP3; a baseline changes the
+        learner (``algorithm``, ``reward_fn`` and ``mosaic_kwargs``, its arguments from MOSAIC's ``learner_kwargs``).
+        """
         return {}
 
     @staticmethod
@@ -451,7 +453,7 @@ class HiP3:
         description = job_to_dict(job)
         if os.path.exists(path):
             with open(path) as file:
-                if json.load(file) != description:
+                if not same_job(json.load(file), description):
                     raise ValueError(
                         f"{job.job_dir} holds a job with other settings; use another run_dir (nothing there was changed)"
                     )

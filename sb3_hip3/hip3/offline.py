@@ -12,10 +12,9 @@ MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resume
 """
 
 import copy
-import inspect
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -26,15 +25,9 @@ from stable_baselines3.common.logger import configure
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
 from sb3_hip3.common.io import save_atomically, write_text_atomically
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
-from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
-
-#: MOSAIC's own constructor arguments, which a SAC job (``penalty_coef`` set) leaves out: read from the signatures, so
-#: that a new MOSAIC argument cannot reach SAC.
-MOSAIC_ONLY_ARGUMENTS = tuple(
-    name for name in inspect.signature(MOSAIC.__init__).parameters if name not in inspect.signature(SAC.__init__).parameters
-)
 
 PROGRESS_FILE = "progress.json"
 
@@ -50,9 +43,13 @@ class ReferenceVectorJob:
     :param ensemble_path: a saved :class:`ProbabilisticEnsemble`.
     :param start_states_path: ``.npy`` of model-rollout start states (the dataset's observations), (N, obs_dim).
     :param env_id: gymnasium id of the task (termination function).
-    :param mosaic_kwargs: MOSAIC constructor arguments (reward bounds, kappa, psi, network sizes, ...).
-    :param penalty_coef: when set, the job trains SB3's SAC on ``r_hat - penalty_coef * u`` instead of MOSAIC (the
-        linear-scalarization baseline); the reference vectors are then unused, the budget and snapshots the same.
+    :param mosaic_kwargs: the learner's constructor arguments (MOSAIC's: reward bounds, kappa, psi, network sizes ...;
+        the name is the field's in the ``job.json`` of earlier runs).
+    :param algorithm: the learner the job trains: MOSAIC toward the reference vectors (Alg. 1), or another SB3
+        off-policy algorithm on the model env's reward (the linear-scalarization baseline's SAC); the reference vectors
+        are then unused, the budget and snapshots the same.
+    :param reward_fn: the model env's reward for the learner (``None``: ``r_hat``; the LS pool's
+        :class:`~sb3_hip3.dynamics.model_env.UncertaintyPenalty`).
     :param bc_steps: line 6's initialization: 0 keeps SB3's; n > 0 first fits the new policy's actor to the
         dataset's actions by ``n`` steps of behaviour cloning (:func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`,
         MOSAIC's batch size and learning rate).
@@ -76,7 +73,8 @@ class ReferenceVectorJob:
     n_model_eval_rollouts: int
     model_eval_horizon: int
     mosaic_kwargs: dict[str, Any] = field(default_factory=dict)
-    penalty_coef: float | None = None
+    algorithm: type[SAC] = MOSAIC
+    reward_fn: RewardFn | None = None
     bc_steps: int = 0
     actions_path: str | None = None
     log_formats: tuple[str, ...] = ("csv",)
@@ -129,13 +127,12 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         n_envs=job.n_model_eval_rollouts,
         seed=None if seed is None else seed + 1,
     )
-    algorithm: type[SAC] = MOSAIC
+    algorithm = job.algorithm
+    env.reward_fn = job.reward_fn
     # A copy: SB3 writes into the policy_kwargs it is given, and the job's own arguments must stay as recorded.
-    kwargs = copy.deepcopy({"reference_vector": job.reference_vector, **job.mosaic_kwargs})
-    if job.penalty_coef is not None:
-        algorithm = SAC
-        env.reward_fn = UncertaintyPenalty(job.penalty_coef)
-        kwargs = {key: value for key, value in kwargs.items() if key not in MOSAIC_ONLY_ARGUMENTS}
+    kwargs = copy.deepcopy(job.mosaic_kwargs)
+    if issubclass(algorithm, MOSAIC):
+        kwargs["reference_vector"] = job.reference_vector
     if progress["blocks_done"] > 0:
         model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
@@ -210,7 +207,11 @@ def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str
 
 #: Opt-in job fields at the value that leaves the job as it was before the field existed: a description leaves them
 #: out there, so that run folders made before the field resume.
-_OPT_IN_FIELDS: dict[str, Any] = {"bc_steps": 0}
+_OPT_IN_FIELDS: dict[str, Any] = {"bc_steps": 0, "algorithm": MOSAIC, "reward_fn": None}
+#: Fields of earlier versions of the job at the value that means what leaving them out means now: a recorded
+#: description holding one there is the same job (``penalty_coef``: the LS pool's flag before ``algorithm`` and
+#: ``reward_fn``; None on every MOSAIC job).
+_RETIRED_FIELDS: dict[str, Any] = {"penalty_coef": None}
 #: Job fields that do not change what a job computes: a folder may move, or a job run on another device.
 _RUN_ONLY_FIELDS = (
     "job_dir",
@@ -231,7 +232,18 @@ def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
     """
     description = {
         key: value
-        for key, value in asdict(job).items()
+        for key, value in ((item.name, getattr(job, item.name)) for item in fields(job))
         if key not in _RUN_ONLY_FIELDS and not (key in _OPT_IN_FIELDS and value == _OPT_IN_FIELDS[key])
     }
-    return json.loads(json.dumps(description, default=lambda value: f"{value.__module__}.{value.__qualname__}"))
+    return json.loads(json.dumps(description, default=_json_name))
+
+
+def _json_name(value: Any) -> str:
+    """A class by its qualified name, anything else (a reward function's instance) by its repr."""
+    return f"{value.__module__}.{value.__qualname__}" if isinstance(value, type) else repr(value)
+
+
+def same_job(recorded: dict[str, Any], description: dict[str, Any]) -> bool:
+    """Whether a ``job.json`` written by this or an earlier version describes the job of ``description``."""
+    current = {key: value for key, value in recorded.items() if not (key in _RETIRED_FIELDS and value == _RETIRED_FIELDS[key])}
+    return current == description
