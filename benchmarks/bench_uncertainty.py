@@ -30,12 +30,12 @@ import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 
-from sb3_hip3.common.hyperparams import load_hyperparams
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.uncertainty import auto_kappa
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.dynamics.ensemble import UNCERTAINTY_MEASURES
+from sb3_hip3.hyperparameters import load_hyperparams
 
 ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 N_PROBE = 5000

@@ -2,7 +2,7 @@
 #
 # `paper` is Table 6 of the paper; every env block merges it and sets the per-env values. A novel-task id
 # (HopperNovel-v4, ...) uses its base env's block. The `mini` and `smoke` presets override keys of the env block:
-# sb3_hip3.common.hyperparams.load_hyperparams("hip3", "Hopper-v4", preset="mini").
+# sb3_hip3.hyperparameters.load_hyperparams("hip3", "Hopper-v4", preset="mini").
 # Keys are exactly the HiP3 constructor's; values the paper does not give are marked "not in Table 6".
 
 paper: &paper

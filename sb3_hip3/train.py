@@ -31,12 +31,12 @@ import sb3_hip3  # noqa: F401  (registers the novel envs)
 from sb3_hip3.baselines import MOPO_CONFIGS
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv
 from sb3_hip3.hip3.scale import dataset_objective_scale
+from sb3_hip3.hyperparameters import PRESETS, load_hyperparams
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.recipes import fit_ensemble, learn_online, make_online_learner, make_pool_builder, train_mopo
 

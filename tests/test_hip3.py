@@ -1,3 +1,4 @@
+import inspect
 import io
 import json
 import os
@@ -612,3 +613,12 @@ def test_behaviour_cloning_starts_every_policy_at_the_datas_actions(tmp_path, ho
     # A run without behaviour cloning describes its jobs as before the option existed (old run folders resume).
     with open(os.path.join(str(tmp_path), "bc0", "offline", "ref0", "job.json")) as file:
         assert "bc_steps" not in json.load(file)
+
+
+def test_online_arguments_are_hip3_arguments_the_offline_stage_does_not_read():
+    arguments = set(inspect.signature(HiP3.__init__).parameters)
+    assert hip3_module.ONLINE_ARGUMENTS <= arguments
+    # The offline stage's own settings are not among them.
+    assert not {"n_reference_vectors", "block_steps", "kappa", "mosaic_kwargs", "bc_steps", "offline_tau"} & (
+        hip3_module.ONLINE_ARGUMENTS
+    )

@@ -3,17 +3,15 @@ from pathlib import Path
 
 import pytest
 import yaml
-from stable_baselines3 import SAC
 from torch import nn
 
-from sb3_hip3.baselines import MBPO, LinearScalarizationPool
+from sb3_hip3 import hyperparameters as hp
 from sb3_hip3.baselines.ls_pool import DEFAULT_PENALTIES
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
-from sb3_hip3.common import hyperparams as hp
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.hyperparams import HIP3_KEYS, PRESETS, base_env_id, load_hyperparams, parse_kwargs
 from sb3_hip3.hip3 import HiP3
+from sb3_hip3.hyperparameters import HIP3_KEYS, PRESETS, base_env_id, load_hyperparams, parse_kwargs
 from sb3_hip3.mosaic import MOSAIC
 
 REPO_HYPERPARAMS = Path(__file__).resolve().parents[1] / "hyperparams"
@@ -331,25 +329,25 @@ def test_yaml_anchor_merge_in_conf_file(tmp_path):
     assert (params["kappa"], params["tau"]) == (4.0, 0.03)
 
 
-def test_allowed_keys_follow_the_constructors():
-    mosaic_arguments = set(inspect.signature(MOSAIC.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
-    assert mosaic_arguments == set(hp.MOSAIC_KEYS)
-    assert hp.ALLOWED_KEYS["mosaic"] - mosaic_arguments == set(hp.MODEL_ENV_KEYS + hp.ZOO_KEYS) - {"n_envs"}
+def test_allowed_keys_are_the_constructors_arguments_a_file_may_set(tmp_path):
+    # Read from the signatures: a constructor argument is a file key unless the caller sets it.
+    hip3_arguments = set(inspect.signature(HiP3.__init__).parameters)
+    assert hp.ALLOWED_KEYS["hip3"] == hip3_arguments - {"self", "env_id", "run_dir", "n_jobs", "log_formats", "seed",
+                                                         "device", "verbose"} | {"n_timesteps", "policy"}  # fmt: skip
+    assert hp.ALLOWED_KEYS["mosaic"] >= set(inspect.signature(MOSAIC.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
     assert {"learning_starts", "train_freq", "policy_kwargs"} <= hp.ALLOWED_KEYS["sac"]
-    # MBPO: its own arguments (less those its caller sets) and SAC's, less the replay buffer class it fixes.
-    sac_keys = set(inspect.signature(SAC.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
-    mbpo_arguments = set(inspect.signature(MBPO.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
-    mbpo_arguments -= {"env_id", "termination_fn", "ensemble", "kwargs"}
-    assert mbpo_arguments - sac_keys == set(hp.MBPO_MODEL_KEYS)
-    assert set(hp.MBPO_KEYS) == set(hp.MBPO_MODEL_KEYS) | sac_keys - {"replay_buffer_class"}
-    assert hp.ALLOWED_KEYS["mbpo"] == set(hp.MBPO_KEYS + hp.RUN_KEYS)
+    # MBPO fixes its replay buffer class and takes its model's settings; MOPO + MBPO adds the offline stage's.
+    assert (
+        "replay_buffer_class" not in hp.ALLOWED_KEYS["mbpo"] and {"model_train_freq", "real_ratio"} <= hp.ALLOWED_KEYS["mbpo"]
+    )
     assert hp.ALLOWED_KEYS["mopo_mbpo"] == hp.ALLOWED_KEYS["mbpo"] | set(hp.MOPO_OFFLINE_KEYS)
     # The LS pool: HiP3's arguments but the reference vectors', and its penalties.
-    ls_pool_arguments = set(inspect.signature(LinearScalarizationPool.__init__).parameters) - {"self", "env_id", "kwargs"}
-    hip3_arguments = set(inspect.signature(HiP3.__init__).parameters)
-    assert ls_pool_arguments == {"penalties"}
-    assert set(hp.REFERENCE_VECTOR_KEYS) <= hip3_arguments
-    assert hp.ALLOWED_KEYS["ls_pool"] == set(HIP3_KEYS) - set(hp.REFERENCE_VECTOR_KEYS) | ls_pool_arguments
+    assert hp.ALLOWED_KEYS["ls_pool"] == hp.ALLOWED_KEYS["hip3"] - set(hp.REFERENCE_VECTOR_KEYS) | {"penalties"}
+    # What the caller sets is refused in a file, by name.
+    conf = tmp_path / "conf.yml"
+    conf.write_text("Hopper-v4:\n  seed: 3\n")
+    with pytest.raises(ValueError, match="seed"):
+        load_hyperparams("hip3", "Hopper-v4", conf_file=conf)
 
 
 @pytest.mark.parametrize("preset", [p for p in PRESETS if p != "paper"])

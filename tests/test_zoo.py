@@ -16,8 +16,8 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3 import SAC
 
 from sb3_hip3 import MOSAIC, ModelEnvVecEnv, OfflineDataset, ProbabilisticEnsemble, get_termination_fn, load_dataset
-from sb3_hip3.common.hyperparams import load_hyperparams
 from sb3_hip3.dynamics.model_gym_env import MODEL_ENV_ID, ModelGymEnv
+from sb3_hip3.hyperparameters import load_hyperparams
 
 REPO = Path(__file__).resolve().parents[1]
 ZOO_TRAIN = REPO / "zoo_configs" / "train.py"

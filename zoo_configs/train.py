@@ -11,7 +11,7 @@ external algorithms (entries in ``rl_zoo3.ALGOS``, the hyper-parameters passed w
 - ``mosaic`` is registered as an rl-zoo3 algorithm (``sb3_hip3.MOSAIC``); importing ``sb3_hip3`` registers the
   novel-task envs and ``sb3_hip3/ModelEnv-v0``, the learned model as a gymnasium env.
 - For ``sac`` and ``mosaic`` the hyper-parameters come from this repository's ``hyperparams/<algo>.yml``, resolved by
-  :func:`sb3_hip3.common.hyperparams.load_hyperparams` for ``--env`` and ``--preset`` (``paper``, ``mini`` or
+  :func:`sb3_hip3.hyperparameters.load_hyperparams` for ``--env`` and ``--preset`` (``paper``, ``mini`` or
   ``smoke``; default ``paper``). ``-conf FILE`` is an override file of the same layout and ``-params key:value``
   overrides single keys; both are checked against the algorithm's keys. The resolved block is handed to rl-zoo3 as
   its ``-conf`` file, and rl-zoo3 saves it as ``config.yml`` in the run folder.
@@ -34,8 +34,8 @@ import yaml
 from rl_zoo3.utils import StoreDict
 
 import sb3_hip3
-from sb3_hip3.common.hyperparams import PRESETS, load_hyperparams
 from sb3_hip3.dynamics.model_gym_env import MODEL_ENV_ID
+from sb3_hip3.hyperparameters import PRESETS, load_hyperparams
 
 #: Algorithms whose hyper-parameters this wrapper reads from ``hyperparams/``.
 OUR_HYPERPARAMS = ("sac", "mosaic")

@@ -8,8 +8,8 @@ import sys
 from sb3_hip3.benchmark.protocol import ABLATIONS, DEFAULT_METHODS, FAMILY_ENV_IDS, METHODS, TASKS, TRACKED_CELLS
 from sb3_hip3.benchmark.report import summary_table
 from sb3_hip3.benchmark.schedule import run_benchmark
-from sb3_hip3.common.hyperparams import PRESETS
 from sb3_hip3.data import DATASET_KINDS
+from sb3_hip3.hyperparameters import PRESETS
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,13 +24,13 @@ from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset
 from sb3_hip3.benchmark.store import Layout, finished_twin, write_json
 from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.hyperparams import load_hyperparams
 from sb3_hip3.common.io import atomic_path, save_atomically
 from sb3_hip3.data import load_dataset, make_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.hip3.diagnostics import pool_table
+from sb3_hip3.hyperparameters import load_hyperparams
 from sb3_hip3.peers import run_d3rlpy
 from sb3_hip3.recipes import fit_ensemble, learn_online, make_online_learner, make_pool_builder, train_mopo
 

@@ -14,8 +14,9 @@ from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
 from sb3_hip3.benchmark.protocol import Job
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.hyperparams import load_hyperparams
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES
+from sb3_hip3.hip3.hip3 import ONLINE_ARGUMENTS
+from sb3_hip3.hyperparameters import load_hyperparams
 
 #: Part of the settings hash of each method's offline and online jobs: raised when a code change alters what that
 #: method computes, so that its finished results are recomputed rather than reported next to new ones. A change in
@@ -44,32 +45,9 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
     "d3rlpy_calql": _PEER_KEYS,
     "d3rlpy_iql": _PEER_KEYS,
 }
-#: HiP3 settings that change only the online stage: variants differing in these share one offline pool.
-ONLINE_ONLY_KEYS = frozenset(
-    (
-        "n_timesteps",
-        "n_online_policies",
-        "topk_method",
-        "topk_rollouts",
-        "topk_horizon",
-        "fqe_kwargs",
-        "bandit",
-        "bandit_kwargs",
-        "model_train_freq",
-        "model_retain_epochs",
-        "online_rollout_length",
-        "online_rollout_batch_size",
-        "real_ratio",
-        "gradient_steps",
-        "ent_coef",
-        "online_objective",
-        "uncertainty_brake",
-        "anchor_coef",
-        "anchor_steps",
-        "eval_freq",
-        "n_eval_episodes",
-    )
-)
+#: HiP3 settings that change only the online stage (HiP3's own :data:`~sb3_hip3.hip3.hip3.ONLINE_ARGUMENTS` and the
+#: online budget): variants differing in these share one offline pool.
+ONLINE_ONLY_KEYS = ONLINE_ARGUMENTS | {"n_timesteps"}
 #: Opt-in HiP3 settings at the value that leaves Algorithm 1 as it was before the option existed. A job's settings leave
 #: them out, so adding such an option keeps the results made without it (the code path is the same; a change of that
 #: path bumps the method's revision instead).

@@ -46,6 +46,33 @@ OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
 #: What the arms maximize online (see HiP3's ``online_objective``).
 ONLINE_OBJECTIVES = ("tradeoff", "reward")
+#: HiP3's constructor arguments that only :meth:`HiP3.finetune` reads (Alg. 1 lines 13-27: top-K, bandit, online Dyna
+#: and SAC, the evaluations): two HiP3s that differ in these build the same pool. Next to the constructor, so that a new
+#: argument is placed here or not where it is added.
+ONLINE_ARGUMENTS = frozenset(
+    (
+        "n_online_policies",
+        "topk_method",
+        "topk_rollouts",
+        "topk_horizon",
+        "fqe_kwargs",
+        "bandit",
+        "bandit_kwargs",
+        "model_train_freq",
+        "model_retain_epochs",
+        "online_rollout_length",
+        "online_rollout_batch_size",
+        "real_ratio",
+        "gradient_steps",
+        "ent_coef",
+        "online_objective",
+        "uncertainty_brake",
+        "anchor_coef",
+        "anchor_steps",
+        "eval_freq",
+        "n_eval_episodes",
+    )
+)
 #: One real step as SB3's ``ReplayBuffer.add`` takes it: obs, next_obs, action, reward, done, infos.
 Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]
 FORMAT = "sb3_hip3.HiP3/2"

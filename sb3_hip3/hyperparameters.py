@@ -40,6 +40,10 @@ import yaml
 from stable_baselines3 import SAC
 from torch import nn
 
+from sb3_hip3.baselines import MBPO, LinearScalarizationPool
+from sb3_hip3.hip3 import HiP3
+from sb3_hip3.mosaic import MOSAIC
+
 #: Presets every shipped file defines. ``paper`` is Table 6 (a baseline's file: its own paper's values); ``midi`` runs in
 #: hours, ``mini`` in minutes and ``smoke`` in seconds on 2 CPU cores (see PROTOCOL.md), every file at the budgets of
 #: ``hip3.yml``'s preset. These names are reserved: no env block may use them.
@@ -62,56 +66,22 @@ ACTIVATION_FUNCTIONS: dict[str, type[nn.Module]] = {
     for cls in (nn.ReLU, nn.Tanh, nn.ELU, nn.LeakyReLU, nn.SiLU, nn.GELU, nn.Mish, nn.Sigmoid, nn.Softplus, nn.Identity)
 }
 
-#: The keys of ``hip3.yml``: exactly the HiP3 constructor's hyper-parameters.
-HIP3_KEYS = (
-    "n_timesteps",
-    "policy",
-    "policy_kwargs",
-    "n_reference_vectors",
-    "tau_a",
-    "tau_b",
-    "epsilon",
-    "n_global_blocks",
-    "n_local_blocks",
-    "block_steps",
-    "n_offline_policies",
-    "n_online_policies",
-    "offline_rollout_length",
-    "offline_rollout_batch_size",
-    "kappa",
-    "constraint_threshold",
-    "n_model_eval_rollouts",
-    "model_eval_horizon",
-    "mosaic_kwargs",
-    "model_fit_kwargs",
-    "topk_method",
-    "topk_rollouts",
-    "topk_horizon",
-    "fqe_kwargs",
-    "bandit",
-    "bandit_kwargs",
-    "model_train_freq",
-    "model_retain_epochs",
-    "online_rollout_length",
-    "online_rollout_batch_size",
-    "real_ratio",
-    "learning_rate",
-    "batch_size",
-    "gamma",
-    "tau",
-    "offline_tau",
-    "gradient_steps",
-    "ent_coef",
-    "max_ent_coef",
-    "online_objective",
-    "uncertainty_brake",
-    "anchor_coef",
-    "anchor_steps",
-    "bc_steps",
-    "ensemble_kwargs",
-    "eval_freq",
-    "n_eval_episodes",
-)
+#: Set by whoever runs the algorithm (rl-zoo passes them as arguments of its own), never by a file.
+CALLER_ARGUMENTS = ("self", "env", "seed", "verbose", "device", "tensorboard_log", "_init_setup_model", "kwargs")
+#: HiP3's arguments of the same kind: where its files go and how its jobs run.
+HIP3_CALLER_ARGUMENTS = ("env_id", "run_dir", "n_jobs", "log_formats")
+#: Keys a face reads around the learner in every file: the online budget and the policy class.
+FACE_KEYS = ("n_timesteps", "policy")
+
+
+def constructor_keys(algorithm: type, *excluded: str) -> tuple[str, ...]:
+    """The arguments of ``algorithm``'s constructor a file may set: its signature less :data:`CALLER_ARGUMENTS`."""
+    names = inspect.signature(algorithm.__init__).parameters  # type: ignore[misc]
+    return tuple(name for name in names if name not in (*CALLER_ARGUMENTS, *excluded))
+
+
+#: The keys of ``hip3.yml``: HiP3's constructor arguments, read from it, and the faces' keys.
+HIP3_KEYS = FACE_KEYS + constructor_keys(HiP3, *HIP3_CALLER_ARGUMENTS)
 
 #: Keys rl-zoo3's ExperimentManager consumes itself instead of passing them to the algorithm.
 ZOO_KEYS = (
@@ -128,69 +98,21 @@ ZOO_KEYS = (
     "noise_std",
 )
 
-#: MOSAIC's constructor arguments, less those its caller sets. Listed, not read from MOSAIC, because ``common`` imports
-#: no other subpackage; a test keeps the list equal to the signature.
-MOSAIC_KEYS = (
-    "policy",
-    "reference_vector",
-    "constraint_threshold",
-    "kappa",
-    "uncertainty_key",
-    "reward_bounds",
-    "utility_bounds",
-    "horizon",
-    "similarity",
-    "max_ent_coef",
-    "ascent_gram",
-    "ascent_scale",
-    "learning_rate",
-    "buffer_size",
-    "learning_starts",
-    "batch_size",
-    "tau",
-    "gamma",
-    "train_freq",
-    "gradient_steps",
-    "action_noise",
-    "replay_buffer_class",
-    "replay_buffer_kwargs",
-    "optimize_memory_usage",
-    "n_steps",
-    "ent_coef",
-    "target_update_interval",
-    "target_entropy",
-    "use_sde",
-    "sde_sample_freq",
-    "use_sde_at_warmup",
-    "stats_window_size",
-    "policy_kwargs",
-)
+#: MOSAIC's constructor arguments, less those its caller sets.
+MOSAIC_KEYS = constructor_keys(MOSAIC)
 
 #: Keys of ``mosaic.yml`` that configure the model env MOSAIC learns in, not MOSAIC: the horizon and the number of
 #: parallel model rollouts (the model VecEnv's ``n_envs``), and how to fit the ensemble.
 MODEL_ENV_KEYS = ("rollout_length", "rollout_batch_size", "ensemble_kwargs")
 
-#: Set by whoever runs the algorithm (rl-zoo passes them as arguments of its own), never by a file.
-CALLER_ARGUMENTS = ("self", "env", "seed", "verbose", "device", "tensorboard_log", "_init_setup_model")
-
-_SAC_KEYS = tuple(name for name in inspect.signature(SAC.__init__).parameters if name not in CALLER_ARGUMENTS)
+_SAC_KEYS = constructor_keys(SAC)
 
 #: Keys the training CLI reads itself around the learner: the online budget and the learning-curve evaluations.
 RUN_KEYS = ("n_timesteps", "eval_freq", "n_eval_episodes")
 
-#: MBPO's own constructor arguments (``sb3_hip3.baselines.MBPO``), the Dyna loop's settings. Listed, not read from MBPO,
-#: for the reason given at :data:`MOSAIC_KEYS`; its caller sets ``env_id``, ``termination_fn`` and ``ensemble``.
-MBPO_MODEL_KEYS = (
-    "ensemble_kwargs",
-    "model_train_freq",
-    "rollout_length",
-    "rollout_schedule",
-    "rollout_batch_size",
-    "model_retain_epochs",
-    "real_ratio",
-    "model_fit_kwargs",
-    "initial_rollout_states",
-)
+#: MBPO's own constructor arguments (``sb3_hip3.baselines.MBPO``), the Dyna loop's settings, less those its caller
+#: sets (``env_id``, ``termination_fn``, ``ensemble``).
+MBPO_MODEL_KEYS = tuple(key for key in constructor_keys(MBPO, "env_id", "termination_fn", "ensemble") if key not in _SAC_KEYS)
 
 #: MBPO's keys: its own and SAC's, less ``replay_buffer_class`` (MBPO's is always its mixed real / model buffer).
 MBPO_KEYS = MBPO_MODEL_KEYS + tuple(key for key in _SAC_KEYS if key != "replay_buffer_class")
@@ -211,7 +133,9 @@ ALLOWED_KEYS: dict[str, frozenset[str]] = {
     "sac": frozenset(_SAC_KEYS + ZOO_KEYS),
     "mbpo": frozenset(MBPO_KEYS + RUN_KEYS),
     "mopo_mbpo": frozenset(MBPO_KEYS + RUN_KEYS + MOPO_OFFLINE_KEYS),
-    "ls_pool": frozenset(("penalties", *(key for key in HIP3_KEYS if key not in REFERENCE_VECTOR_KEYS))),
+    "ls_pool": frozenset(
+        (*constructor_keys(LinearScalarizationPool, "env_id"), *(key for key in HIP3_KEYS if key not in REFERENCE_VECTOR_KEYS))
+    ),
 }
 
 _NOVEL_ID = re.compile(r"^(?P<name>.+)Novel(?P<version>-v\d+)$")
