@@ -188,7 +188,8 @@ def test_linear_scalarization_pool(tmp_path):
         recorded = json.load(file)
     assert recorded["algorithm"] == "stable_baselines3.sac.sac.SAC"
     assert recorded["reward_fn"] == "UncertaintyPenalty(penalty_coef=2.0)"
-    assert "reference_vector" not in recorded["mosaic_kwargs"] and "kappa" not in recorded["mosaic_kwargs"]
+    # The pool's own settings stay (kappa scores every snapshot's J_u as HiP3's do).
+    assert recorded["mosaic_kwargs"]["kappa"] == pool.kappa_value
 
 
 def test_a_job_description_of_an_earlier_version_is_the_same_job():

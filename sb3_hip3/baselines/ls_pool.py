@@ -1,6 +1,5 @@
 """The linear-scalarization pool (the paper's DiME-style comparison, A.7): one SAC per penalty, the same bandit online."""
 
-import inspect
 from collections.abc import Sequence
 from typing import Any
 
@@ -35,11 +34,5 @@ class LinearScalarizationPool(HiP3):
         self.penalties = tuple(float(penalty) for penalty in penalties)
         self.config["penalties"] = list(self.penalties)
 
-    def _job_overrides(self, index: int, learner_kwargs: dict[str, Any]) -> dict[str, Any]:
-        # SAC takes the arguments of MOSAIC's that are SAC's own (MOSAIC subclasses it): its signature says which.
-        sac_arguments = inspect.signature(SAC.__init__).parameters
-        return {
-            "algorithm": SAC,
-            "reward_fn": UncertaintyPenalty(self.penalties[index]),
-            "mosaic_kwargs": {key: value for key, value in learner_kwargs.items() if key in sac_arguments},
-        }
+    def _job_overrides(self, index: int) -> dict[str, Any]:
+        return {"algorithm": SAC, "reward_fn": UncertaintyPenalty(self.penalties[index])}

@@ -456,20 +456,18 @@ class HiP3:
                 rollout_batch_size=self.offline_rollout_batch_size,
                 n_model_eval_rollouts=self.n_model_eval_rollouts,
                 model_eval_horizon=self.model_eval_horizon,
+                mosaic_kwargs=mosaic_kwargs,
                 log_formats=self.log_formats,
                 seed=None if self.seed is None else self.seed + 1000 * (i + 1),
                 device=self.device,
-                **{"mosaic_kwargs": mosaic_kwargs, **self._job_overrides(i, mosaic_kwargs)},
+                **self._job_overrides(i),
             )
             self._claim_job_dir(job)
             jobs.append(job)
         return jobs
 
-    def _job_overrides(self, index: int, learner_kwargs: dict[str, Any]) -> dict[str, Any]:
-        """
-        :class:`ReferenceVectorJob` fields of job ``index`` other than HiP3's: none for HiP3; a baseline changes the
-        learner (``algorithm``, ``reward_fn`` and ``mosaic_kwargs``, its arguments from MOSAIC's ``learner_kwargs``).
-        """
+    def _job_overrides(self, index: int) -> dict[str, Any]:
+        """Extra :class:`ReferenceVectorJob` fields of job ``index``: none for HiP3; a baseline's learner and reward."""
         return {}
 
     @staticmethod

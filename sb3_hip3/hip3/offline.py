@@ -12,6 +12,7 @@ MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resume
 """
 
 import copy
+import inspect
 import json
 import os
 from dataclasses import dataclass, field, fields
@@ -43,8 +44,8 @@ class ReferenceVectorJob:
     :param ensemble_path: a saved :class:`ProbabilisticEnsemble`.
     :param start_states_path: ``.npy`` of model-rollout start states (the dataset's observations), (N, obs_dim).
     :param env_id: gymnasium id of the task (termination function).
-    :param mosaic_kwargs: the learner's constructor arguments (MOSAIC's: reward bounds, kappa, psi, network sizes ...;
-        the name is the field's in the ``job.json`` of earlier runs).
+    :param mosaic_kwargs: MOSAIC's constructor arguments (reward bounds, kappa, psi, network sizes, ...); ``kappa``
+        also scores every snapshot's J_u. Another ``algorithm`` takes those its signature names.
     :param algorithm: the learner the job trains: MOSAIC toward the reference vectors (Alg. 1), or another SB3
         off-policy algorithm on the model env's reward (the linear-scalarization baseline's SAC); the reference vectors
         are then unused, the budget and snapshots the same.
@@ -133,6 +134,11 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
     kwargs = copy.deepcopy(job.mosaic_kwargs)
     if issubclass(algorithm, MOSAIC):
         kwargs["reference_vector"] = job.reference_vector
+    else:
+        # The job's settings are MOSAIC's (kappa also scores every snapshot's J_u): another learner takes those its
+        # constructor's signature names.
+        accepted = inspect.signature(algorithm.__init__).parameters
+        kwargs = {key: value for key, value in kwargs.items() if key in accepted}
     if progress["blocks_done"] > 0:
         model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
