@@ -300,28 +300,18 @@ def train_mosaic(args: argparse.Namespace, hyperparams: dict[str, Any], folder: 
     return evaluation.records
 
 
-def train_sac(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str) -> list[dict]:
-    """SAC from scratch on the online env."""
+def train_online(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str) -> list[dict]:
+    """
+    SAC or MBPO (``args.algo``) from scratch on the online env; MBPO's model is learned from the real steps alone,
+    with ``--env``'s termination.
+    """
     n_timesteps = hyperparams.pop("n_timesteps")
     policy = hyperparams.pop("policy", "MlpPolicy")
     eval_freq = hyperparams.pop("eval_freq", 1000)
     n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
     env = Monitor(gym.make(args.online_env or args.env))
     model = make_online_learner(
-        "sac", env, args.env, hyperparams, policy=policy, seed=args.seed, device=args.device, verbose=args.verbose
-    )
-    return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
-
-
-def train_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folder: str) -> list[dict]:
-    """MBPO from scratch on the online env: its model is learned from the real steps alone, with ``--env``'s termination."""
-    n_timesteps = hyperparams.pop("n_timesteps")
-    policy = hyperparams.pop("policy", "MlpPolicy")
-    eval_freq = hyperparams.pop("eval_freq", 1000)
-    n_eval_episodes = hyperparams.pop("n_eval_episodes", 10)
-    env = Monitor(gym.make(args.online_env or args.env))
-    model = make_online_learner(
-        "mbpo", env, args.env, hyperparams, policy=policy, seed=args.seed, device=args.device, verbose=args.verbose
+        args.algo, env, args.env, hyperparams, policy=policy, seed=args.seed, device=args.device, verbose=args.verbose
     )
     return _learn_online(model, args, folder, n_timesteps, eval_freq, n_eval_episodes)
 
@@ -406,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
     th.manual_seed(args.seed)
     np.random.seed(args.seed)
     if dataset is None:
-        records = {"sac": train_sac, "mbpo": train_mbpo}[args.algo](args, hyperparams, folder)
+        records = train_online(args, hyperparams, folder)
     else:
         trainers: dict[str, Callable[[argparse.Namespace, dict[str, Any], str, OfflineDataset], list[dict]]] = {
             "hip3": train_hip3,
