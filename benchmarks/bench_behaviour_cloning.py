@@ -23,7 +23,7 @@ from stable_baselines3 import SAC
 
 from sb3_hip3.benchmark import FAMILY_ENV_IDS
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.data import load_dataset
 
 HELD_OUT = 5000
@@ -98,8 +98,7 @@ def main() -> None:
         lines += measure(name, args.data_dir, sorted(args.steps), args.net)
         print("\n".join(lines[-2 * len(args.steps) :]), flush=True)
     if args.out:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text("\n".join(lines) + "\n")
+        write_text_atomically(args.out, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

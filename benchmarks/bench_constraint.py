@@ -17,7 +17,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
@@ -104,8 +104,7 @@ def main() -> None:
         "",
     ]
     if args.out:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text("\n".join(lines))
+        write_text_atomically(args.out, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ import numpy as np
 import torch as th
 
 from sb3_hip3.baselines import MOPO
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.data import load_dataset
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
@@ -96,8 +96,7 @@ def write_table(lines: list[str], out: str | None, append: bool) -> None:
     if append and os.path.exists(out):
         with open(out) as file:
             previous = file.read() + "\n"
-    with atomic_path(out) as tmp:
-        tmp.write_text(previous + "\n".join(lines) + "\n")
+    write_text_atomically(out, previous + "\n".join(lines) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,7 +20,7 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
 
@@ -112,8 +112,7 @@ def main() -> None:
         "",
     ]
     if args.out:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text("\n".join(lines))
+        write_text_atomically(args.out, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.common.uncertainty import auto_kappa
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
@@ -64,8 +64,7 @@ def fitted_ensemble(path: str, env_id: str, preset: str, cache: str, seed: int) 
     metrics = ensemble.fit(dataset, **settings["model_fit_kwargs"])
     os.makedirs(cache, exist_ok=True)
     fit = {"epochs": metrics["epochs"], "fit_s": time.perf_counter() - start}
-    with atomic_path(cached + ".json") as tmp:
-        tmp.write_text(json.dumps(fit))
+    write_text_atomically(cached + ".json", json.dumps(fit))
     ensemble.save(cached)
     return ensemble, fit
 
@@ -111,8 +110,7 @@ def measure(path: str, preset: str, cache: str, seed: int) -> list[dict]:
                     "fit s": round(fit["fit_s"], 1),
                 }
             )
-    with atomic_path(rows_path) as tmp:
-        tmp.write_text(json.dumps(results))
+    write_text_atomically(rows_path, json.dumps(results))
     return results
 
 

@@ -23,7 +23,7 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import configure
 
-from sb3_hip3.common.io import atomic_path
+from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.mosaic import MOSAIC
 
 
@@ -119,8 +119,7 @@ def main() -> None:
         "",
     ]
     if args.out:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text("\n".join(lines))
+        write_text_atomically(args.out, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -211,13 +211,15 @@ def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str
     return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
 
 
-#: Opt-in job fields at the value that leaves the job as it was before the field existed: a description leaves them
-#: out there, so that run folders made before the field resume.
-_OPT_IN_FIELDS: dict[str, Any] = {"bc_steps": 0, "algorithm": MOSAIC, "reward_fn": None}
-#: Fields of earlier versions of the job at the value that means what leaving them out means now: a recorded
-#: description holding one there is the same job (``penalty_coef``: the LS pool's flag before ``algorithm`` and
-#: ``reward_fn``; None on every MOSAIC job).
-_RETIRED_FIELDS: dict[str, Any] = {"penalty_coef": None}
+#: Job fields (of this version or an earlier one) at the value that leaves the job as it was without them, as JSON:
+#: a description leaves them out there, so run folders made before a field existed (or after one was retired) still
+#: describe the same job. ``penalty_coef``: the LS pool's flag before ``algorithm`` and ``reward_fn``.
+_NEUTRAL_FIELDS: dict[str, Any] = {
+    "bc_steps": 0,
+    "algorithm": f"{MOSAIC.__module__}.{MOSAIC.__qualname__}",
+    "reward_fn": None,
+    "penalty_coef": None,
+}
 #: Job fields that do not change what a job computes: a folder may move, or a job run on another device.
 _RUN_ONLY_FIELDS = (
     "job_dir",
@@ -236,12 +238,8 @@ def job_to_dict(job: ReferenceVectorJob) -> dict[str, Any]:
 
     Written next to the job, so that a run resumed in the same folder can check that it is the same job.
     """
-    description = {
-        key: value
-        for key, value in ((item.name, getattr(job, item.name)) for item in fields(job))
-        if key not in _RUN_ONLY_FIELDS and not (key in _OPT_IN_FIELDS and value == _OPT_IN_FIELDS[key])
-    }
-    return json.loads(json.dumps(description, default=_json_name))
+    description = {item.name: getattr(job, item.name) for item in fields(job) if item.name not in _RUN_ONLY_FIELDS}
+    return _without_neutral_fields(json.loads(json.dumps(description, default=_json_name)))
 
 
 def _json_name(value: Any) -> str:
@@ -249,7 +247,10 @@ def _json_name(value: Any) -> str:
     return f"{value.__module__}.{value.__qualname__}" if isinstance(value, type) else repr(value)
 
 
+def _without_neutral_fields(description: dict[str, Any]) -> dict[str, Any]:
+    return {key: value for key, value in description.items() if key not in _NEUTRAL_FIELDS or value != _NEUTRAL_FIELDS[key]}
+
+
 def same_job(recorded: dict[str, Any], description: dict[str, Any]) -> bool:
     """Whether a ``job.json`` written by this or an earlier version describes the job of ``description``."""
-    current = {key: value for key, value in recorded.items() if not (key in _RETIRED_FIELDS and value == _RETIRED_FIELDS[key])}
-    return current == description
+    return _without_neutral_fields(recorded) == description
