@@ -1,6 +1,7 @@
 """
 The d3rlpy peers: the worker's pure pieces (loaded by file path, as the venv's python runs it) and the runner's
-subprocess plumbing with a fake python. Only the tests marked ``needs_venv`` use the real d3rlpy venv; CI never builds it.
+subprocess plumbing with a fake python. Only the tests marked ``needs_venv`` use the real d3rlpy venv (``.ci/run``
+builds it first).
 """
 
 import importlib.util
