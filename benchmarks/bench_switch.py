@@ -22,6 +22,8 @@ can do that, and the variants take them apart:
 - ``real_ratio<x>``: x of every batch from real transitions (MBPO's 0.05 in every preset).
 - ``anchor<b>[@<n>]``: HiP3's ``anchor_coef=b`` (and ``anchor_steps=n``): after each update the trained arm's actor
   moves the fraction b of the way back to its pool policy.
+- ``bc<beta>[@<n>]``: HiP3's ``behaviour_anchor=beta`` (and ``anchor_steps=n``): every arm's actor climbs
+  ``Q - beta mean|Q| |a - mu_0(s)|^2``, mu_0 its pool policy (TD3+BC's regularizer; TD3+BC's own weight is 0.4).
 - ``lr<x>``: learning rate x for every online network (Table 6: 3e-4).
 - ``critic_pretrain<n>``: before the first real step, every arm's critics take n SAC updates on real transitions
   alone (D_E: the top-K rollouts, which include the falls of the pool's other policies), the actor and temperature
@@ -272,6 +274,14 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
             return None
 
         return anchored
+    if name.startswith("bc") and name[2:3].isdigit():
+        coef, _, steps = name[len("bc") :].partition("@")
+
+        def behaviour_anchored(hip3: HiP3) -> Hook:
+            hip3.behaviour_anchor, hip3.anchor_steps = float(coef), int(steps) if steps else None
+            return None
+
+        return behaviour_anchored
     if name.startswith("actor_warmup"):
         steps = int(name[len("actor_warmup") :])
         return lambda hip3: _Restore(("actor",), steps)
@@ -288,7 +298,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "critic_pretrain<n>, topk_horizon<h>, brake<c>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, <a>+<b>"
         )
     return variants[name]
 

@@ -21,6 +21,7 @@ paper: &paper
   online_objective: 'reward'      # its SAC arms have no Q_u critic: SAC on the reward either way
   uncertainty_brake: 0.0          # hip3.yml's
   anchor_coef: 0.0                # hip3.yml's
+  behaviour_anchor: 0.0
   anchor_steps: null
   bc_steps: 0                     # hip3.yml's
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"

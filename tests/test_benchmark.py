@@ -24,6 +24,7 @@ from sb3_hip3.benchmark import (
     method_settings,
     plan,
     pool_summary,
+    prerequisites,
     preset_settings,
     run_benchmark,
     settings_hash,
@@ -207,6 +208,31 @@ def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
     assert "n_reference_vectors" in offline and "gradient_steps" not in offline and "n_timesteps" not in offline
     with pytest.raises(KeyError):
         method_settings(jobs["sac"], "smoke")["bandit_kwargs"]
+
+
+def test_each_job_waits_for_what_it_reads_not_for_a_whole_stage(tmp_path):
+    layout = Layout(str(tmp_path), None, "smoke")
+    cells = [("Hopper-v4", "random"), ("Hopper-v4", "medium-replay")]
+    stages = plan("smoke", cells, ("same",), (0, 1), ("sac", "hip3", "mopo_mbpo", "d3rlpy_iql"), None, layout)
+    needs = {job.name: {other.name for other in wanted} for job, wanted in prerequisites(stages).items()}
+    random, replay = "dataset-hopper-random-seed0", "dataset-hopper-medium-replay-seed0"
+    # An ensemble waits for its dataset alone, a pool for its dataset and its seed's model.
+    assert needs["ensemble-hopper-random-seed1"] == {random}
+    assert needs["offline-hip3-hopper-random-seed0"] == {random, "ensemble-hopper-random-seed0"}
+    # An online job waits for its own method's pool and its seed's model, not for the other seed or the other method.
+    assert needs["online-hip3-hopper-random-same-seed0"] == {
+        random, "ensemble-hopper-random-seed0", "offline-hip3-hopper-random-seed0",
+    }  # fmt: skip
+    assert needs["online-mopo_mbpo-hopper-medium-replay-same-seed1"] == {
+        replay, "ensemble-hopper-medium-replay-seed1", "offline-mopo_mbpo-hopper-medium-replay-seed1",
+    }  # fmt: skip
+    # A peer reads the dataset alone; SAC nothing, and its copy on the other dataset its twin.
+    assert needs["online-d3rlpy_iql-hopper-random-same-seed0"] == {random}
+    assert needs["online-sac-hopper-random-same-seed1"] == set()
+    assert needs["online-sac-hopper-medium-replay-same-seed1"] == {"online-sac-hopper-random-same-seed1"}
+    # Every prerequisite comes from an earlier stage, so the loop cannot wait on itself.
+    stage_of = {job.name: index for index, stage in enumerate(stages) for job in stage}
+    assert all(stage_of[other] < stage_of[name] for name, wanted in needs.items() for other in wanted)
 
 
 def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):

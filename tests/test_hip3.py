@@ -19,7 +19,7 @@ from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
-from sb3_hip3.hip3.finetune import HierarchicalSAC, UncertaintyBrake
+from sb3_hip3.hip3.finetune import BehaviourAnchor, HierarchicalSAC, UncertaintyBrake
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -577,11 +577,65 @@ def test_the_anchor_pulls_each_trained_actor_back_to_its_pool_policy(offline_hip
         assert same == (anchor_coef == 1.0)
 
 
-def test_the_anchor_falls_linearly_to_zero_over_anchor_steps():
-    schedule = SimpleNamespace(anchor_coef=0.5, anchor_steps=100)
-    fractions = [HierarchicalSAC.anchor_fraction(schedule, t) for t in (0, 50, 100, 200)]  # type: ignore[arg-type]
-    assert fractions == pytest.approx([0.5, 0.25, 0.0, 0.0])
-    assert HierarchicalSAC.anchor_fraction(SimpleNamespace(anchor_coef=0.5, anchor_steps=None), 10**6) == 0.5  # type: ignore[arg-type]
+def test_the_anchors_fall_linearly_to_zero_over_anchor_steps():
+    schedule = SimpleNamespace(anchor_steps=100)
+    decays = [HierarchicalSAC.anchor_decay(schedule, t) for t in (0, 50, 100, 200)]  # type: ignore[arg-type]
+    assert decays == pytest.approx([1.0, 0.5, 0.0, 0.0])
+    assert HierarchicalSAC.anchor_decay(SimpleNamespace(anchor_steps=None), 10**6) == 1.0  # type: ignore[arg-type]
+
+
+class BehaviourAnchorProbe(BrakeProbe):
+    """BrakeProbe, and the active arm's pool actions on its batch at the switch and the anchor's reference at the end."""
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self.arm = self.model.active_arm
+        with torch.no_grad():
+            self.pool_actions = self.model.arms[self.arm].policy.actor(self.batch.observations, deterministic=True)
+
+    def _on_training_end(self) -> None:
+        arm = self.model.arms[self.arm]
+        with torch.no_grad():
+            self.reference_at_end = arm.behaviour_anchor.reference_fn(self.batch.observations)
+            self.actions_at_end = arm.policy.actor(self.batch.observations, deterministic=True)
+        self.updates = self.model.arm_updates[self.arm]
+
+
+def test_the_behaviour_anchor_subtracts_the_pull_to_the_pool_actions_from_the_actors_critic_only(offline_hip3):
+    probe, coef = BehaviourAnchorProbe(), 3.0
+    offline_hip3.behaviour_anchor = coef
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    finally:
+        offline_hip3.behaviour_anchor = 0.0
+    for q, plain in zip(probe.regression, probe.plain):
+        torch.testing.assert_close(q, plain)
+    assert probe.target_is_policys and probe.same_parameters
+    # The actor's view: Q - beta mean|min Q| |a - mu_0(s)|^2, mu_0 the pool policy's deterministic action.
+    actions = probe.batch.actions
+    scale = torch.min(torch.cat(probe.plain, dim=1), dim=1)[0].abs().mean()
+    expected = -coef * scale * ((actions - probe.pool_actions) ** 2).sum(dim=1, keepdim=True)
+    for q, plain in zip(probe.actor_view, probe.plain):
+        torch.testing.assert_close(q - plain, expected, rtol=1e-4, atol=1e-5)
+    # mu_0 stays the policy at the switch while SAC moves the actor.
+    assert probe.updates > 0
+    torch.testing.assert_close(probe.reference_at_end, probe.pool_actions)
+    assert not torch.allclose(probe.actions_at_end, probe.pool_actions)
+
+
+def test_the_behaviour_anchor_pulls_the_action_back_toward_the_pool_policys():
+    critic = torch.nn.Module()
+    critic.forward = lambda obs, actions: (actions.sum(dim=1, keepdim=True),) * 2  # the critic pulls every action up
+    anchor = BehaviourAnchor(critic, lambda obs: torch.zeros(len(obs), 2), coef=2.0)
+    actions = torch.full((4, 2), 0.5, requires_grad=True)
+    torch.min(torch.cat(anchor(torch.zeros(4, 3), actions), dim=1), dim=1)[0].sum().backward()
+    # d/da (sum a - 2 mean|Q| |a|^2) at a = (0.5, 0.5), mean|Q| = 1 held fixed: 1 - 2 * 2 * 0.5 < 0: back toward 0.
+    np.testing.assert_allclose(actions.grad.numpy(), -1.0, rtol=1e-6)
+    # Off the actor's call (replay or target actions, no gradient) the critic is unchanged.
+    replay = torch.full((4, 2), 0.5)
+    torch.testing.assert_close(anchor(torch.zeros(4, 3), replay)[0], torch.ones(4, 1))
+    with pytest.raises(ValueError, match="behaviour_anchor"):
+        HiP3("Hopper-v4", behaviour_anchor=-1.0)
 
 
 @pytest.mark.parametrize("kwargs", [{"anchor_coef": 1.5}, {"anchor_coef": -0.1}, {"anchor_steps": 0}])

@@ -1,6 +1,7 @@
 """
-The plan (the jobs of a benchmark or an ablation in dependency stages) and :func:`run_benchmark`, which runs the jobs
-not yet done on a local process pool and writes the report.
+The plan (the jobs of a benchmark or an ablation in dependency stages, and each job's prerequisites) and
+:func:`run_benchmark`, which runs the jobs not yet done on a local process pool, each as soon as its prerequisites
+are done, and writes the report.
 """
 
 import multiprocessing
@@ -8,6 +9,7 @@ import os
 import tempfile
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import replace
 from typing import Any
 
 import pandas as pd
@@ -79,6 +81,39 @@ def plan(
                         computed.add(twin_key)
                         online.append(job)
     return [stage for stage in (datasets, ensembles, offline, online, copies) if stage]
+
+
+def prerequisites(stages: Sequence[Sequence[Job]]) -> dict[Job, set[Job]]:
+    """
+    The jobs of earlier stages each job of ``stages`` waits for (:func:`_serves`): no job waits for a whole stage, so
+    the offline stage of seed 0 runs while the ensemble of seed 2 is still fitting.
+    """
+    needs: dict[Job, set[Job]] = {}
+    earlier: list[Job] = []
+    for stage in stages:
+        for job in stage:
+            needs[job] = {other for other in earlier if _serves(other, job)}
+        earlier.extend(stage)
+    return needs
+
+
+def _serves(earlier: Job, job: Job) -> bool:
+    """
+    Whether ``job`` reads what ``earlier`` made: a copy its twin (the same job on another dataset); any other job its
+    dataset; an offline job, and the online job of a model-based method, the ensemble of its seed; an online job the
+    offline stage of its method and seed.
+    """
+    if job.method in DATASET_FREE_METHODS:
+        return earlier.kind == "online" and replace(earlier, dataset=job.dataset) == job
+    if (earlier.env_id, earlier.dataset) != (job.env_id, job.dataset):
+        return False
+    if earlier.kind == "dataset":
+        return True
+    if earlier.seed != job.seed:
+        return False
+    if earlier.kind == "ensemble":
+        return job.method not in PEER_METHODS
+    return earlier.kind == "offline" and job.kind == "online" and earlier.method == job.method
 
 
 def ablation_variants(ablation: str, names: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
@@ -154,25 +189,32 @@ def run_benchmark(
         # Built once here (minutes, a download), not inside the first peer job.
         ensure_d3rlpy_venv()
     stages = plan(preset, cells, tasks, seeds, methods, ablation, layout, variants)
-    todo = [[job for job in stage if not is_done(job, layout)] for stage in stages]
-    bar = tqdm(total=sum(len(stage) for stage in stages), desc="benchmark jobs", unit="job", disable=not progress_bar)
-    bar.update(sum(len(stage) for stage in stages) - sum(len(stage) for stage in todo))
+    needs = prerequisites(stages)
+    # In plan order, so that a free worker takes the earliest stage's job whose prerequisites are done.
+    waiting = [job for stage in stages for job in stage if not is_done(job, layout)]
+    finished = set(needs) - set(waiting)
+    bar = tqdm(total=len(needs), desc="benchmark jobs", unit="job", disable=not progress_bar)
+    bar.update(len(finished))
     failures: list[str] = []
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as executor:
-        for stage in todo:
-            futures: dict[Future, Job] = {executor.submit(execute, job, layout, preset, device): job for job in stage}
-            pending = set(futures)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    bar.update(1)
-                    if future.exception() is not None:
-                        failures.append(
-                            f"{futures[future].name}: {future.exception()!r} (see {layout.job_dir(futures[future])}/log.txt)"
-                        )
-            if failures:
+        running: dict[Future, Job] = {}
+        while True:
+            # After a failure no job starts (its dependents would fail too); the running ones finish.
+            ready = [job for job in waiting if needs[job] <= finished] if not failures else []
+            for job in ready[: jobs - len(running)]:
+                waiting.remove(job)
+                running[executor.submit(execute, job, layout, preset, device)] = job
+            if not running:
                 break
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                job = running.pop(future)
+                bar.update(1)
+                if future.exception() is None:
+                    finished.add(job)
+                else:
+                    failures.append(f"{job.name}: {future.exception()!r} (see {layout.job_dir(job)}/log.txt)")
     bar.close()
     runs = collect_runs(layout)
     write_report(layout, runs, preset, ablation, command, pools=collect_pools(layout), switch=collect_switch(layout))

@@ -55,6 +55,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "online_objective": "reward",
     "uncertainty_brake": 0.0,
     "anchor_coef": 0.0,
+    "behaviour_anchor": 0.0,
     "anchor_steps": None,
     "bc_steps": 0,
 }

@@ -8,6 +8,7 @@ transition joins D_E (line 26) and the arm alone is updated by SAC on batches fr
 pieces do the acting and storing (``collect_rollouts``, one step) and the update (``SAC.train``).
 """
 
+import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -92,6 +93,44 @@ class UncertaintyBrake(nn.Module):
         return tuple(value + brake for value in values)
 
 
+class BehaviourAnchor(nn.Module):
+    """
+    A critic as SAC's actor sees it when the online actor is held near its pool policy's behaviour: each twin's
+    ``Q(s, a) - beta mean|Q| |a - mu_0(s)|^2`` at the actor's own actions, plain ``Q(s, a)`` everywhere else.
+
+    TD3+BC's regularizer (Fujimoto and Gu, 2021) with its scale: the squared distance (policy-scaled actions, the box
+    [-1, 1]) is weighed against the batch's mean ``|Q|``, so beta is the same number for any reward scale; TD3+BC's
+    alpha = 2.5 is beta = 0.4. mu_0 is the pool policy's deterministic action, the distance taken at the actor's
+    sampled (reparametrized) action. As with :class:`UncertaintyBrake` only the call whose actions carry a gradient
+    gets the term, so the critic still learns the plain return. Unlike the weight anchor
+    (:meth:`HierarchicalSAC.anchor`), the pull is on what the policy does, not on its parameters.
+
+    :param critic: the twin critic SAC trains; its parameters are this module's, in the same order.
+    :param reference_fn: mu_0, observations (batch, obs_dim) to policy-scaled actions (batch, action_dim), no gradient.
+    :param coef: beta, dimensionless (the current value: :class:`HierarchicalSAC` lowers it over ``anchor_steps``).
+    """
+
+    def __init__(self, critic: nn.Module, reference_fn: Callable[[th.Tensor], th.Tensor], coef: float) -> None:
+        super().__init__()
+        self.critic = critic
+        self.reference_fn = reference_fn
+        self.coef = coef
+
+    @property
+    def optimizer(self) -> th.optim.Optimizer:
+        """The wrapped critic's optimizer (``SAC.train`` steps ``self.critic.optimizer``)."""
+        return cast(th.optim.Optimizer, self.critic.optimizer)
+
+    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """Each twin's value, shape (batch, 1) each; less the pull toward mu_0 where ``actions`` carry a gradient."""
+        values = tuple(self.critic(observations, actions))
+        if not actions.requires_grad or self.coef <= 0.0:
+            return values
+        scale = th.cat(values, dim=1).min(dim=1).values.abs().mean().detach()
+        distance = ((actions - self.reference_fn(observations)) ** 2).sum(dim=1, keepdim=True)
+        return tuple(value - self.coef * scale * distance for value in values)
+
+
 @dataclass
 class Arm:
     """
@@ -108,6 +147,8 @@ class Arm:
     reward_bonus: UtilityFn | None = None
     #: The actor's parameters at the switch (what :meth:`HierarchicalSAC.anchor` pulls it back toward).
     offline_actor: list[th.Tensor] | None = None
+    #: The critic view that holds the actor near the pool policy's actions (``behaviour_anchor > 0``).
+    behaviour_anchor: BehaviourAnchor | None = None
 
 
 class HierarchicalSAC(SAC):
@@ -141,8 +182,10 @@ class HierarchicalSAC(SAC):
     :param anchor_coef: b_0: after each update, the trained arm's actor weights move the fraction b_t of the way back
         to their values at the switch (``theta <- theta + b_t (theta_0 - theta)``, weight decay toward the pool
         policy); 0 (default, Alg. 1): no anchor.
-    :param anchor_steps: b_t falls linearly from b_0 to 0 over this many real steps after the switch; ``None``: b_0
-        throughout.
+    :param behaviour_anchor: beta_0 >= 0: every arm's actor climbs ``Q - beta_t mean|Q| |a - mu_0(s)|^2``, mu_0 its
+        pool policy (:class:`BehaviourAnchor`); 0 (default, Alg. 1): none.
+    :param anchor_steps: b_t and beta_t fall linearly from b_0 and beta_0 to 0 over this many real steps after the
+        switch; ``None``: constant.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -159,6 +202,7 @@ class HierarchicalSAC(SAC):
         tradeoff: bool = False,
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
+        behaviour_anchor: float = 0.0,
         anchor_steps: int | None = None,
         **kwargs: Any,
     ) -> None:
@@ -168,6 +212,8 @@ class HierarchicalSAC(SAC):
             raise ValueError("tradeoff and uncertainty_brake read u_hat: they need a utility_fn")
         if not 0.0 <= anchor_coef <= 1.0:
             raise ValueError(f"anchor_coef is a fraction of the way back to the switch, in [0, 1]: got {anchor_coef}")
+        if behaviour_anchor < 0.0:
+            raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
         if anchor_steps is not None and anchor_steps <= 0:
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if len(arm_models) == 0:
@@ -184,7 +230,7 @@ class HierarchicalSAC(SAC):
         self.max_ent_coef = max_ent_coef
         self.utility_fn = utility_fn
         self.tradeoff, self.uncertainty_brake = tradeoff, uncertainty_brake
-        self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
+        self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
         self.bandit = bandit
         self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
@@ -226,6 +272,9 @@ class HierarchicalSAC(SAC):
             arm = self.bandit.select(state)  # line 23
             self.chosen_arms.append(arm)
             self.select_arm(arm)
+            behaviour_anchor = self.arms[arm].behaviour_anchor
+            if behaviour_anchor is not None:
+                behaviour_anchor.coef = self.behaviour_anchor * self.anchor_decay(t)
             # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
             rollout = self.collect_rollouts(
                 self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
@@ -275,13 +324,24 @@ class HierarchicalSAC(SAC):
         if self.uncertainty_brake > 0.0:
             assert utility_fn is not None
             arm.critic = UncertaintyBrake(arm.critic or policy.critic, utility_fn, self.uncertainty_brake)
+        if self.behaviour_anchor > 0.0:
+            reference = copy.deepcopy(policy.actor).requires_grad_(False)
+
+            @th.no_grad()
+            def reference_fn(observations: th.Tensor) -> th.Tensor:
+                return reference(observations, deterministic=True)
+
+            arm.behaviour_anchor = BehaviourAnchor(arm.critic or policy.critic, reference_fn, self.behaviour_anchor)
+            arm.critic = arm.behaviour_anchor
         return arm
+
+    def anchor_decay(self, t: int) -> float:
+        """The anchors' share of their initial strength after real step t: 1 falling linearly to 0 over anchor_steps."""
+        return 1.0 if self.anchor_steps is None else max(0.0, 1.0 - t / self.anchor_steps)
 
     def anchor_fraction(self, t: int) -> float:
         """b_t, the fraction of the way back to the switch an arm's actor moves after its update at real step t."""
-        if self.anchor_steps is None:
-            return self.anchor_coef
-        return self.anchor_coef * max(0.0, 1.0 - t / self.anchor_steps)
+        return self.anchor_coef * self.anchor_decay(t)
 
     @th.no_grad()
     def anchor(self, arm: int, t: int) -> None:

@@ -68,6 +68,7 @@ ONLINE_ARGUMENTS = frozenset(
         "online_objective",
         "uncertainty_brake",
         "anchor_coef",
+        "behaviour_anchor",
         "anchor_steps",
         "eval_freq",
         "n_eval_episodes",
@@ -144,7 +145,12 @@ class HiP3:
         to the pool policy's (decaying to 0 over ``anchor_steps`` real steps; ``None``: constant); 0 (Alg. 1): none.
         Not in the paper: it holds a pool policy through SAC's first steps, which otherwise lose it
         (``benchmarks/results/switch``).
-    :param anchor_steps: see ``anchor_coef``.
+    :param behaviour_anchor: beta >= 0: each arm's online actor climbs ``Q - beta mean|Q| |a - mu_0(s)|^2``, mu_0
+        its pool policy's action (TD3+BC's regularizer and scale, :class:`~sb3_hip3.hip3.finetune.BehaviourAnchor`;
+        TD3+BC's alpha = 2.5 is beta = 0.4), decaying to 0 over ``anchor_steps``; 0 (Alg. 1): none. Not in the paper:
+        the pull on the pool policy's behaviour rather than on its weights (``anchor_coef``).
+    :param anchor_steps: both anchors fall linearly to 0 over this many real steps after the switch; ``None``:
+        constant.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -199,6 +205,7 @@ class HiP3:
         online_objective: str = "reward",
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
+        behaviour_anchor: float = 0.0,
         anchor_steps: int | None = None,
         bc_steps: int = 0,
         eval_freq: int = 1000,
@@ -225,6 +232,8 @@ class HiP3:
             raise ValueError(f"anchor_coef is a fraction of the way back to the pool policy, in [0, 1]: got {anchor_coef}")
         if anchor_steps is not None and anchor_steps <= 0:
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
+        if behaviour_anchor < 0:
+            raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
         if uncertainty_brake < 0:
             raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
         if bc_steps < 0:
@@ -259,7 +268,7 @@ class HiP3:
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.online_objective = online_objective
         self.uncertainty_brake = uncertainty_brake
-        self.anchor_coef, self.anchor_steps = anchor_coef, anchor_steps
+        self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
         self.bc_steps = bc_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -717,6 +726,7 @@ class HiP3:
             tradeoff=self.online_objective == "tradeoff",
             uncertainty_brake=self.uncertainty_brake,
             anchor_coef=self.anchor_coef,
+            behaviour_anchor=self.behaviour_anchor,
             anchor_steps=self.anchor_steps,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
