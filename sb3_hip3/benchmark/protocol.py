@@ -45,7 +45,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
     "ascent": {"ascent=mgda": {}, "ascent=unit": {"mosaic_kwargs": "dict(ascent_scale='unit')"}},
     # mini's budget: 10,000 real steps, the decaying anchors released at half of it. The weight anchor (anchor_coef)
-    # and the behaviour anchor (TD3+BC's weight 0.4, and 1: bench_switch measured 0.4, 1 and 2.5 at the switch).
+    # and the behaviour anchor (TD3+BC's weight 0.4, 1 and 2.5, the weights bench_switch measured at the switch).
     "anchor": {
         "anchor=0": {"anchor_coef": 0.0},
         "anchor=0.5": {"anchor_coef": 0.5},
@@ -54,6 +54,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "behaviour=0.4 to 0 over 5000": {"behaviour_anchor": 0.4, "anchor_steps": 5000},
         "behaviour=1": {"behaviour_anchor": 1.0},
         "behaviour=1 to 0 over 5000": {"behaviour_anchor": 1.0, "anchor_steps": 5000},
+        "behaviour=2.5": {"behaviour_anchor": 2.5},
+        "behaviour=2.5 to 0 over 5000": {"behaviour_anchor": 2.5, "anchor_steps": 5000},
     },
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
     # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
