@@ -55,17 +55,53 @@ class TradeoffCritic(nn.Module):
         return tuple(q_r + self.utility_weight * q_u for q_r, q_u in pairs)
 
 
-class UncertaintyBrake(nn.Module):
+class ActorView(nn.Module):
     """
-    A critic as SAC's actor sees it when the online actor avoids what the world model is unsure of: each twin's
-    ``Q(s, a) + c u_hat(s, a)`` at the actor's own actions, plain ``Q(s, a)`` everywhere else.
+    A critic as SAC's actor sees it: each twin's ``Q(s, a)`` plus a term of the subclass's (:meth:`actor_term`) on the
+    call whose actions carry a gradient, plain ``Q(s, a)`` everywhere else.
 
     ``SAC.train`` calls its critic on the replay actions (the critic's regression), on the next actions under
     ``no_grad`` (the target, through ``critic_target``) and on the actor's reparametrized actions, the only call whose
     actions carry a gradient: that call alone gets the term, so the critic still learns the plain return and only the
-    actor's objective changes. u_hat is the current (online, retrained) model's one-step confidence, so the brake
-    fades wherever real data teach the model; the offline critics cannot give that brake, measured to rank the
-    saturated corners above the pool policies' actions (``benchmarks/results/switch/action-gradient.md``).
+    actor's objective changes.
+
+    :param critic: the twin critic SAC trains (SB3 ``ContinuousCritic`` or another view); its parameters are this
+        module's, in the same order, so a Polyak update against the unwrapped target still pairs them.
+    :param coef: the term's weight (0: plain ``Q``).
+    """
+
+    def __init__(self, critic: nn.Module, coef: float) -> None:
+        super().__init__()
+        self.critic = critic
+        self.coef = coef
+
+    @property
+    def optimizer(self) -> th.optim.Optimizer:
+        """The wrapped critic's optimizer (``SAC.train`` steps ``self.critic.optimizer``)."""
+        return cast(th.optim.Optimizer, self.critic.optimizer)
+
+    def actor_term(self, observations: th.Tensor, actions: th.Tensor, values: tuple[th.Tensor, ...]) -> th.Tensor:
+        """What the actor's call adds to every twin, shape (batch, 1), given the twins' plain values."""
+        raise NotImplementedError
+
+    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        """Each twin's value, shape (batch, 1) each; with :meth:`actor_term` added where ``actions`` carry a gradient."""
+        values = tuple(self.critic(observations, actions))
+        if not actions.requires_grad or self.coef <= 0.0:
+            return values
+        term = self.actor_term(observations, actions, values)
+        return tuple(value + term for value in values)
+
+
+class UncertaintyBrake(ActorView):
+    """
+    A critic as SAC's actor sees it when the online actor avoids what the world model is unsure of: each twin's
+    ``Q(s, a) + c u_hat(s, a)`` at the actor's own actions, plain ``Q(s, a)`` everywhere else.
+
+    An :class:`ActorView`: the critic still learns the plain return. u_hat is the current (online, retrained) model's
+    one-step confidence, so the brake fades wherever real data teach the model; the offline critics cannot give that
+    brake, measured to rank the saturated corners above the pool policies' actions
+    (``benchmarks/results/switch/action-gradient.md``).
 
     :param critic: the twin critic SAC trains (SB3 ``ContinuousCritic`` or :class:`TradeoffCritic`); its parameters
         are this module's, in the same order, so a Polyak update against the unwrapped target still pairs them.
@@ -74,26 +110,15 @@ class UncertaintyBrake(nn.Module):
     """
 
     def __init__(self, critic: nn.Module, utility_fn: UtilityFn, coef: float) -> None:
-        super().__init__()
-        self.critic = critic
+        super().__init__(critic, coef)
         self.utility_fn = utility_fn
-        self.coef = coef
 
-    @property
-    def optimizer(self) -> th.optim.Optimizer:
-        """The wrapped critic's optimizer (``SAC.train`` steps ``self.critic.optimizer``)."""
-        return cast(th.optim.Optimizer, self.critic.optimizer)
-
-    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        """Each twin's value, shape (batch, 1) each; with ``c u_hat`` added where ``actions`` carry a gradient."""
-        values = tuple(self.critic(observations, actions))
-        if not actions.requires_grad:
-            return values
-        brake = self.coef * self.utility_fn(observations, actions)
-        return tuple(value + brake for value in values)
+    def actor_term(self, observations: th.Tensor, actions: th.Tensor, values: tuple[th.Tensor, ...]) -> th.Tensor:
+        """``c u_hat(s, a)``."""
+        return self.coef * self.utility_fn(observations, actions)
 
 
-class BehaviourAnchor(nn.Module):
+class BehaviourAnchor(ActorView):
     """
     A critic as SAC's actor sees it when the online actor is held near its pool policy's behaviour: each twin's
     ``Q(s, a) - beta mean|Q| |a - mu_0(s)|^2`` at the actor's own actions, plain ``Q(s, a)`` everywhere else.
@@ -101,9 +126,8 @@ class BehaviourAnchor(nn.Module):
     TD3+BC's regularizer (Fujimoto and Gu, 2021) with its scale: the squared distance (policy-scaled actions, the box
     [-1, 1]) is weighed against the batch's mean ``|Q|``, so beta is the same number for any reward scale; TD3+BC's
     alpha = 2.5 is beta = 0.4. mu_0 is the pool policy's deterministic action, the distance taken at the actor's
-    sampled (reparametrized) action. As with :class:`UncertaintyBrake` only the call whose actions carry a gradient
-    gets the term, so the critic still learns the plain return. Unlike the weight anchor
-    (:meth:`HierarchicalSAC.anchor`), the pull is on what the policy does, not on its parameters.
+    sampled (reparametrized) action. An :class:`ActorView`, so the critic still learns the plain return. Unlike the
+    weight anchor (:meth:`HierarchicalSAC.anchor`), the pull is on what the policy does, not on its parameters.
 
     :param critic: the twin critic SAC trains; its parameters are this module's, in the same order.
     :param reference_fn: mu_0, observations (batch, obs_dim) to policy-scaled actions (batch, action_dim), no gradient.
@@ -111,24 +135,14 @@ class BehaviourAnchor(nn.Module):
     """
 
     def __init__(self, critic: nn.Module, reference_fn: Callable[[th.Tensor], th.Tensor], coef: float) -> None:
-        super().__init__()
-        self.critic = critic
+        super().__init__(critic, coef)
         self.reference_fn = reference_fn
-        self.coef = coef
 
-    @property
-    def optimizer(self) -> th.optim.Optimizer:
-        """The wrapped critic's optimizer (``SAC.train`` steps ``self.critic.optimizer``)."""
-        return cast(th.optim.Optimizer, self.critic.optimizer)
-
-    def forward(self, observations: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        """Each twin's value, shape (batch, 1) each; less the pull toward mu_0 where ``actions`` carry a gradient."""
-        values = tuple(self.critic(observations, actions))
-        if not actions.requires_grad or self.coef <= 0.0:
-            return values
+    def actor_term(self, observations: th.Tensor, actions: th.Tensor, values: tuple[th.Tensor, ...]) -> th.Tensor:
+        """``-beta mean|min Q| |a - mu_0(s)|^2``, the scale held fixed (no gradient through it)."""
         scale = th.cat(values, dim=1).min(dim=1).values.abs().mean().detach()
         distance = ((actions - self.reference_fn(observations)) ** 2).sum(dim=1, keepdim=True)
-        return tuple(value - self.coef * scale * distance for value in values)
+        return -self.coef * scale * distance
 
 
 @dataclass
