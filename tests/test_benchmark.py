@@ -203,6 +203,11 @@ def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
     # A method's code revision is part of its hash only.
     monkeypatch.setitem(benchmark.METHOD_REVISIONS, "sac", benchmark.METHOD_REVISIONS["sac"] + 1)
     assert settings_hash(jobs["sac"], "smoke") != before["sac"] and settings_hash(jobs["hip3"], "smoke") == before["hip3"]
+    # An online revision reruns that method's online jobs and keeps its pools.
+    offline_hip3 = Job("offline", "hip3", "Hopper-v4", "random", 0)
+    pool_hash = settings_hash(offline_hip3, "smoke")
+    monkeypatch.setitem(benchmark.ONLINE_REVISIONS, "hip3", benchmark.ONLINE_REVISIONS["hip3"] + 1)
+    assert settings_hash(jobs["hip3"], "smoke") != before["hip3"] and settings_hash(offline_hip3, "smoke") == pool_hash
     # The offline MOPO job reads no online key; a job reading a key outside its method's fails loudly.
     offline = method_settings(Job("offline", "mopo_mbpo", "Hopper-v4", "random", 0), "smoke")
     assert "n_reference_vectors" in offline and "gradient_steps" not in offline and "n_timesteps" not in offline

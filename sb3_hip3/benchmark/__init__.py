@@ -7,9 +7,10 @@ Jobs are (method, dataset, task, seed). Offline artifacts (datasets, ensembles, 
 per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` with a
 hash of the settings it ran with and is never rerun while they stay the same; an interrupted benchmark started again
 goes on with what is missing, and a job whose settings changed (an edit of a YAML key it reads, its method's
-:data:`METHOD_REVISIONS`) runs again instead of mixing old and new numbers. Results go to
-``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of the final normalized score
-per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve PNG per cell.
+:data:`METHOD_REVISIONS`, or for its online jobs alone :data:`ONLINE_REVISIONS`) runs again instead of mixing old and
+new numbers. Results go to ``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of
+the final normalized score per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve
+PNG per cell.
 
 Every method gets the same scaled budget, taken from ``hyperparams/hip3.yml``'s preset: the same online env steps
 (HiP3's top-K rollouts included), the same updates per env step, the same offline updates where there is an offline
@@ -56,6 +57,7 @@ from sb3_hip3.benchmark.settings import (
     METHOD_SETTINGS,
     NEUTRAL_SETTINGS,
     ONLINE_ONLY_KEYS,
+    ONLINE_REVISIONS,
     budget,
     job_settings,
     method_settings,
@@ -67,10 +69,11 @@ from sb3_hip3.benchmark.store import Layout, finished_results, finished_twin, ha
 
 __all__ = [
     "ABLATIONS", "DATASET_FREE_METHODS", "DEFAULT_METHODS", "FAMILY_ENV_IDS", "METHODS", "METHOD_REVISIONS",
-    "METHOD_SETTINGS", "NEUTRAL_SETTINGS", "ONLINE_ONLY_KEYS", "PEER_METHODS", "POOL_EPISODES", "RUN_COLUMNS",
-    "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout", "ablation_variants", "budget",
-    "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch", "default_variant", "execute",
-    "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done", "job_settings", "main",
-    "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites", "preset_settings", "run_benchmark",
-    "run_offline_job", "run_online_job", "settings_hash", "summary_table", "switch_summary", "write_report",
+    "METHOD_SETTINGS", "NEUTRAL_SETTINGS", "ONLINE_ONLY_KEYS", "ONLINE_REVISIONS", "PEER_METHODS", "POOL_EPISODES",
+    "RUN_COLUMNS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout", "ablation_variants",
+    "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch", "default_variant",
+    "execute", "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done", "job_settings",
+    "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites", "preset_settings",
+    "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table", "switch_summary",
+    "write_report",
 ]  # fmt: skip

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from sb3_hip3.benchmark.protocol import ABLATIONS, SWITCH_METHODS
-from sb3_hip3.benchmark.settings import METHOD_REVISIONS, budget, preset_settings
+from sb3_hip3.benchmark.settings import METHOD_REVISIONS, ONLINE_REVISIONS, budget, preset_settings
 from sb3_hip3.benchmark.store import Layout, finished_results
 from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.families import env_family
@@ -130,6 +130,12 @@ def summary_table(runs: pd.DataFrame, last: int = 1) -> pd.DataFrame:
     return grouped.agg(["mean", "std", "count"]).reset_index()
 
 
+def _revision(method: str) -> str:
+    """A method's code revision as the report states it: ``3``, or ``3 (online 1)`` once its online stage changed alone."""
+    online = ONLINE_REVISIONS.get(method, 0)
+    return f"{METHOD_REVISIONS[method]}" + (f" (online {online})" if online else "")
+
+
 def _markdown_table(table: pd.DataFrame) -> list[str]:
     """One row per cell, one column per method, ``mean ± std (n)``, the best mean of the row in bold."""
     methods = sorted(table["method"].unique())
@@ -220,7 +226,7 @@ def write_report(
     if command:
         lines += [f"Command: `{command}`", ""]
     methods = [] if runs.empty else sorted({label.split("[")[0] for label in runs["method"].unique()})
-    revisions = ", ".join(f"{method} {METHOD_REVISIONS[method]}" for method in methods) or "none"
+    revisions = ", ".join(f"{method} {_revision(method)}" for method in methods) or "none"
     lines += [
         "Final D4RL normalized score (mean ± sample std over seeds, n = seeds finished); best mean per row in bold. "
         "Every run below was made with the settings of this checkout (each job's `done.json` holds the hash of the "

@@ -23,6 +23,9 @@ from sb3_hip3.hyperparameters import load_hyperparams
 #: code several methods run raises each of them: the Dyna engine (hip3, ls_pool, mbpo, mopo_mbpo), the evaluation
 #: (``EvaluationCallback``, ``evaluation_seed``: all of them).
 METHOD_REVISIONS = {"hip3": 3, "ls_pool": 3, "sac": 2, "mbpo": 2, "mopo_mbpo": 3, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
+#: Raised instead when a change alters only a method's online stage: its online jobs rerun, its finished offline
+#: pools (the long part of a HiP3 run) stay current. 0 is left out of the hash (the results made before it existed).
+ONLINE_REVISIONS = {"hip3": 0, "ls_pool": 0, "mopo_mbpo": 0}
 _SAC_KEYS = (
     "learning_rate", "batch_size", "gamma", "tau", "policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq",
     "n_eval_episodes",
@@ -86,6 +89,8 @@ def job_settings(job: Job, preset: str) -> dict[str, Any]:
     if job.method == "ls_pool":
         extra["penalties"] = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
     revision = METHOD_REVISIONS[job.method]
+    if job.kind == "online" and ONLINE_REVISIONS.get(job.method, 0):
+        extra["online_revision"] = ONLINE_REVISIONS[job.method]
     return {"revision": revision, "job": asdict(job), "settings": method_settings(job, preset), **extra}
 
 
