@@ -31,6 +31,10 @@ can do that, and the variants take them apart:
 - ``brake<c>``: HiP3's ``uncertainty_brake=c``: every arm's actor climbs ``Q + c u_hat`` of the online model (u_hat
   one step, through the model; the critic unchanged).
 - ``topk_horizon<h>``: the top-K selection's real rollouts cut at h steps (mini: 100; ``bench_topk.py``).
+- ``conservative<c>[@<n>]``: HiP3's ``conservative_coef=c`` (and ``anchor_steps=n``): CQL(H)'s penalty on every
+  arm's critic, each critic update also lowering ``log mean exp Q(s, a)`` over uniform and current-policy actions
+  (importance-weighted) and raising ``Q`` at the batch's own actions: whether the actor's run to the action corners
+  is the critic extrapolating to actions no batch holds.
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
@@ -128,7 +132,8 @@ class ArmProbe(BaseCallback):
             self.hook(self.model)
         if self.model.num_timesteps in self.steps:
             self._probe()
-        return True
+        # Nothing is probed past the last step: stop there rather than spend the rest of the budget.
+        return self.model.num_timesteps < max(self.steps)
 
 
 class _Restore:
@@ -231,6 +236,18 @@ def _critic_pretrain(updates: int) -> Hook:
     return hook
 
 
+def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
+    """``<weight>[@<steps>]``: HiP3's ``key`` at that weight, falling to 0 over ``steps`` real steps (none: constant)."""
+    coef, _, steps = text.partition("@")
+
+    def set_weight(hip3: HiP3) -> Hook:
+        setattr(hip3, key, float(coef))
+        hip3.anchor_steps = int(steps) if steps else None
+        return None
+
+    return set_weight
+
+
 #: Variants that set one HiP3 attribute from the number after their prefix: prefix -> (attribute, parser).
 NUMERIC_VARIANTS: dict[str, tuple[str, Callable[[str], Any]]] = {
     "alpha": ("ent_coef", lambda text: f"auto_{float(text):g}"),
@@ -274,14 +291,9 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
             return None
 
         return anchored
-    if name.startswith("bc") and name[2:3].isdigit():
-        coef, _, steps = name[len("bc") :].partition("@")
-
-        def behaviour_anchored(hip3: HiP3) -> Hook:
-            hip3.behaviour_anchor, hip3.anchor_steps = float(coef), int(steps) if steps else None
-            return None
-
-        return behaviour_anchored
+    for prefix, key in (("bc", "behaviour_anchor"), ("conservative", "conservative_coef")):
+        if name.startswith(prefix) and name[len(prefix) : len(prefix) + 1].isdigit():
+            return _decaying(key, name[len(prefix) :])
     if name.startswith("actor_warmup"):
         steps = int(name[len("actor_warmup") :])
         return lambda hip3: _Restore(("actor",), steps)
@@ -298,7 +310,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, conservative<c>, <a>+<b>"
         )
     return variants[name]
 

@@ -31,6 +31,9 @@ paper: &paper
   # Not in the paper: each arm's online actor climbs Q - behaviour_anchor mean|Q| |a - mu_0(s)|^2, mu_0 its pool
   # policy's action (TD3+BC's regularizer; its own weight is 0.4), falling to 0 over anchor_steps too. 0: Alg. 1.
   behaviour_anchor: 0.0
+  # Not in the paper: weight of CQL(H)'s penalty on each arm's online critic loss, falling to 0 over anchor_steps
+  # too (the critics otherwise value the action box's corners no batch holds). 0: Alg. 1.
+  conservative_coef: 0.0
   anchor_steps: null
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.

@@ -22,6 +22,7 @@ paper: &paper
   uncertainty_brake: 0.0          # hip3.yml's
   anchor_coef: 0.0                # hip3.yml's
   behaviour_anchor: 0.0
+  conservative_coef: 0.0          # hip3.yml's
   anchor_steps: null
   bc_steps: 0                     # hip3.yml's
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"

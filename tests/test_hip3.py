@@ -19,7 +19,7 @@ from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
-from sb3_hip3.hip3.finetune import BehaviourAnchor, HierarchicalSAC, UncertaintyBrake
+from sb3_hip3.hip3.finetune import BehaviourAnchor, ConservativePenalty, HierarchicalSAC, UncertaintyBrake
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -621,6 +621,71 @@ def test_the_behaviour_anchor_subtracts_the_pull_to_the_pool_actions_from_the_ac
     assert probe.updates > 0
     torch.testing.assert_close(probe.reference_at_end, probe.pool_actions)
     assert not torch.allclose(probe.actions_at_end, probe.pool_actions)
+
+
+def test_the_conservative_penalty_lowers_the_critic_off_the_batch_actions_and_raises_it_on_them():
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "Pendulum-v1", seed=0)
+    critic, actor = model.policy.critic, model.policy.actor
+    observations = torch.as_tensor(np.stack([model.observation_space.sample() for _ in range(32)]))
+    batch = SimpleNamespace(observations=observations, actions=torch.zeros(32, 1))  # every stored action is 0
+    penalty = ConservativePenalty(critic, actor, lambda n: batch, coef=1.0, n_states=32)
+    corners = torch.ones(32, 1)
+
+    def gap() -> float:
+        with torch.no_grad():
+            return float(torch.min(critic(observations, batch.actions)[0] - critic(observations, corners)[0]))
+
+    before = penalty.penalty().item()
+    handle = critic.optimizer.register_step_pre_hook(penalty)
+    for _ in range(200):  # no TD loss: the optimizer steps on the penalty's gradient alone
+        critic.optimizer.zero_grad()
+        critic.optimizer.step()
+    handle.remove()
+    # Minimizing log-mean-exp over the box minus Q at the stored actions: the stored action ends above the corner.
+    assert gap() > 0.5
+    assert penalty.last_value < before
+    penalty.coef = 0.0
+    unchanged = [p.detach().clone() for p in critic.parameters()]
+    critic.optimizer.register_step_pre_hook(penalty)
+    critic.optimizer.zero_grad()
+    critic.optimizer.step()
+    assert all(torch.equal(a, b) for a, b in zip(unchanged, critic.parameters()))
+
+
+class PenaltyProbe(BaseCallback):
+    """The penalty's weight on the acting arm at two steps, and whether its optimizer is hooked while learning."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.coefs: dict[int, float] = {}
+
+    def _on_step(self) -> bool:
+        arm = self.model.arms[self.model.active_arm]
+        self.coefs[self.model.num_timesteps] = arm.conservative.coef
+        self.hooked = len(arm.policy.critic.optimizer._optimizer_step_pre_hooks)
+        self.optimizer = arm.policy.critic.optimizer
+        return True
+
+
+def test_the_conservative_penalty_decays_over_anchor_steps_and_is_unhooked_after_learning(offline_hip3, tmp_path):
+    probe = PenaltyProbe()
+    offline_hip3.conservative_coef, offline_hip3.anchor_steps = 2.0, 40
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe, log_dir=str(tmp_path))
+    finally:
+        offline_hip3.conservative_coef, offline_hip3.anchor_steps = 0.0, None
+    # Set before each real step t of the learner from anchor_decay(t): 2 (1 - t / 40), 0 once released.
+    for t, coef in probe.coefs.items():
+        assert coef == pytest.approx(2.0 * max(0.0, 1 - t / 40))
+    assert max(probe.coefs) > 40
+    assert probe.hooked == 1
+    assert len(probe.optimizer._optimizer_step_pre_hooks) == 0
+    progress = pd.read_csv(tmp_path / "progress.csv")
+    assert progress["train/conservative_penalty"].notna().any()
+    with pytest.raises(ValueError, match="conservative_coef"):
+        HiP3("Hopper-v4", conservative_coef=-1.0)
 
 
 def test_the_behaviour_anchor_pulls_the_action_back_toward_the_pool_policys():

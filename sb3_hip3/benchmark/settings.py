@@ -59,6 +59,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "uncertainty_brake": 0.0,
     "anchor_coef": 0.0,
     "behaviour_anchor": 0.0,
+    "conservative_coef": 0.0,
     "anchor_steps": None,
     "bc_steps": 0,
 }

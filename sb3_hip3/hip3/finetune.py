@@ -8,8 +8,9 @@ transition joins D_E (line 26) and the arm alone is updated by SAC on batches fr
 pieces do the acting and storing (``collect_rollouts``, one step) and the update (``SAC.train``).
 """
 
+import contextlib
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -19,6 +20,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq
 from stable_baselines3.common.utils import get_parameters_by_name
+from stable_baselines3.sac.policies import Actor
 from torch import nn
 
 from sb3_hip3.common.bandits import BaseBandit
@@ -145,6 +147,80 @@ class BehaviourAnchor(ActorView):
         return -self.coef * scale * distance
 
 
+class ConservativePenalty:
+    """
+    CQL(H)'s penalty (Kumar et al., 2020) on a critic SAC trains, added to its TD loss as a step pre-hook of its
+    optimizer: before each critic step the gradient of
+
+        ``coef * sum over twins of (E_s[log mean_a exp(Q(s, a) - log p(a))] - E_(s,a)[Q(s, a)])``
+
+    joins the TD loss's. s and a are a fresh batch of ``n_states`` transitions from the replay buffer (D_E and D_M
+    mixed, as SAC's batches); the log-mean-exp is over ``n_actions`` actions drawn from the uniform box and
+    ``n_actions`` from the arm's current policy, each weighted by its density p. It lowers the critic wherever no
+    batch holds the action and raises it at the batch's own: at the switch every batch holds only the pool policy's
+    actions, and a plain critic extrapolates off them to the action box's corners, which the actor then climbs
+    (``benchmarks/results/switch/action-gradient.md``).
+
+    :param critic: the twin critic SAC trains (its ``optimizer`` is stepped by ``SAC.train``); called here on actions
+        without a gradient, so a critic view returns its plain values.
+    :param actor: the arm's SB3 actor (``action_log_prob``), read without a gradient.
+    :param sample: draws a replay batch of the given size (observations and policy-scaled actions in [-1, 1]).
+    :param coef: the penalty's weight (0: none); changed between steps to decay it.
+    :param n_actions: actions drawn per state from each of the two proposals.
+    :param n_states: states per penalty batch.
+    """
+
+    def __init__(
+        self,
+        critic: nn.Module,
+        actor: Actor,
+        sample: Callable[[int], Any],
+        coef: float,
+        n_actions: int = 10,
+        n_states: int = 64,
+    ) -> None:
+        self.critic, self.actor, self.sample = critic, actor, sample
+        #: The optimizer ``SAC.train`` steps for this critic, the one to hook.
+        self.optimizer = cast(th.optim.Optimizer, critic.optimizer)
+        self.coef, self.n_actions, self.n_states = coef, n_actions, n_states
+        #: The penalty (without ``coef``) at the last step, for the logger.
+        self.last_value = float("nan")
+
+    def penalty(self) -> th.Tensor:
+        """The penalty on a fresh batch, summed over the twins, a scalar with a gradient in the critic's parameters."""
+        batch = self.sample(self.n_states)
+        observations, action_dim = batch.observations, batch.actions.shape[1]
+        repeated = observations.repeat_interleave(self.n_actions, dim=0)
+        with th.no_grad():
+            uniform = th.empty(len(repeated), action_dim, device=repeated.device).uniform_(-1.0, 1.0)
+            on_policy, log_prob = self.actor.action_log_prob(repeated)
+        # The uniform density on [-1, 1]^d is 2^-d; the policy's is its own log-probability.
+        uniform_log_density = -action_dim * float(np.log(2.0))
+        values = zip(
+            self.critic(repeated, uniform), self.critic(repeated, on_policy), self.critic(observations, batch.actions)
+        )
+        total = th.zeros((), device=observations.device)
+        for q_uniform, q_policy, q_data in values:
+            weighted = th.cat(
+                [
+                    q_uniform.view(-1, self.n_actions) - uniform_log_density,
+                    (q_policy.view(-1) - log_prob).view(-1, self.n_actions),
+                ],
+                dim=1,
+            )
+            log_mean_exp = th.logsumexp(weighted, dim=1) - float(np.log(2 * self.n_actions))
+            total = total + log_mean_exp.mean() - q_data.mean()
+        return total
+
+    def __call__(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        """The optimizer's step pre-hook: add the penalty's gradient to the TD loss's already there."""
+        if self.coef <= 0.0:
+            return
+        value = self.penalty()
+        (self.coef * value).backward()
+        self.last_value = float(value.detach())
+
+
 @dataclass
 class Arm:
     """
@@ -163,6 +239,8 @@ class Arm:
     offline_actor: list[th.Tensor] | None = None
     #: The critic view that holds the actor near the pool policy's actions (``behaviour_anchor > 0``).
     behaviour_anchor: BehaviourAnchor | None = None
+    #: CQL's penalty on the critic SAC trains (``conservative_coef > 0``).
+    conservative: ConservativePenalty | None = None
 
 
 class HierarchicalSAC(SAC):
@@ -198,8 +276,11 @@ class HierarchicalSAC(SAC):
         policy); 0 (default, Alg. 1): no anchor.
     :param behaviour_anchor: beta_0 >= 0: every arm's actor climbs ``Q - beta_t mean|Q| |a - mu_0(s)|^2``, mu_0 its
         pool policy (:class:`BehaviourAnchor`); 0 (default, Alg. 1): none.
-    :param anchor_steps: b_t and beta_t fall linearly from b_0 and beta_0 to 0 over this many real steps after the
-        switch; ``None``: constant.
+    :param conservative_coef: c_0 >= 0: every arm's critic loss gets CQL's penalty with weight c_t
+        (:class:`ConservativePenalty`), so the critic does not value the actions no batch holds above those it
+        does; 0 (default, Alg. 1): plain SAC.
+    :param anchor_steps: b_t, beta_t and c_t fall linearly from b_0, beta_0 and c_0 to 0 over this many real steps
+        after the switch; ``None``: constant.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -217,6 +298,7 @@ class HierarchicalSAC(SAC):
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         behaviour_anchor: float = 0.0,
+        conservative_coef: float = 0.0,
         anchor_steps: int | None = None,
         **kwargs: Any,
     ) -> None:
@@ -228,6 +310,8 @@ class HierarchicalSAC(SAC):
             raise ValueError(f"anchor_coef is a fraction of the way back to the switch, in [0, 1]: got {anchor_coef}")
         if behaviour_anchor < 0.0:
             raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
+        if conservative_coef < 0.0:
+            raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
         if anchor_steps is not None and anchor_steps <= 0:
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if len(arm_models) == 0:
@@ -245,6 +329,7 @@ class HierarchicalSAC(SAC):
         self.utility_fn = utility_fn
         self.tradeoff, self.uncertainty_brake = tradeoff, uncertainty_brake
         self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
+        self.conservative_coef = conservative_coef
         self.bandit = bandit
         self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
@@ -278,34 +363,55 @@ class HierarchicalSAC(SAC):
         # Lines 20-21 at t = 0: the offline model (line 19 needs no D_E fit yet) fills D_M from the top-K steps.
         self.dyna.initial_rollout()
         callback.on_training_start(locals(), globals())
-        while self.num_timesteps < total_timesteps:
-            t = self.num_timesteps + 1
-            self.dyna.real_step(t)  # lines 18-21
-            state = np.asarray(self._last_obs, dtype=np.float32)[0]
-            self.probabilities.append(self.bandit.probabilities(state))  # line 22
-            arm = self.bandit.select(state)  # line 23
-            self.chosen_arms.append(arm)
-            self.select_arm(arm)
-            behaviour_anchor = self.arms[arm].behaviour_anchor
-            if behaviour_anchor is not None:
-                behaviour_anchor.coef = self.behaviour_anchor * self.anchor_decay(t)
-            # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
-            rollout = self.collect_rollouts(
-                self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
-                learning_starts=0, log_interval=log_interval,
-            )  # fmt: skip
-            if not rollout.continue_training:
-                break
-            reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
-            self.bandit.update(arm, state, reward)  # line 25
-            self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
-            self.anchor(arm, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
-            self.arm_updates[arm] += self.gradient_steps
-            self.logger.record("bandit/arm", arm)
-            for k, updates in enumerate(self.arm_updates.tolist()):
-                self.logger.record(f"bandit/updates_arm{k}", updates)
+        with self._critic_penalties():
+            while self.num_timesteps < total_timesteps:
+                t = self.num_timesteps + 1
+                self.dyna.real_step(t)  # lines 18-21
+                state = np.asarray(self._last_obs, dtype=np.float32)[0]
+                self.probabilities.append(self.bandit.probabilities(state))  # line 22
+                arm = self.bandit.select(state)  # line 23
+                self.chosen_arms.append(arm)
+                self.select_arm(arm)
+                behaviour_anchor = self.arms[arm].behaviour_anchor
+                if behaviour_anchor is not None:
+                    behaviour_anchor.coef = self.behaviour_anchor * self.anchor_decay(t)
+                conservative = self.arms[arm].conservative
+                if conservative is not None:
+                    conservative.coef = self.conservative_coef * self.anchor_decay(t)
+                # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
+                rollout = self.collect_rollouts(
+                    self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
+                    learning_starts=0, log_interval=log_interval,
+                )  # fmt: skip
+                if not rollout.continue_training:
+                    break
+                reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
+                self.bandit.update(arm, state, reward)  # line 25
+                self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
+                self.anchor(arm, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
+                self.arm_updates[arm] += self.gradient_steps
+                if conservative is not None:
+                    self.logger.record("train/conservative_penalty", conservative.last_value)
+                self.logger.record("bandit/arm", arm)
+                for k, updates in enumerate(self.arm_updates.tolist()):
+                    self.logger.record(f"bandit/updates_arm{k}", updates)
         callback.on_training_end()
         return self
+
+    @contextlib.contextmanager
+    def _critic_penalties(self) -> Iterator[None]:
+        """Every arm's :class:`ConservativePenalty` hooked on its critic's optimizer while the block runs."""
+        # For one learn() only: the optimizers belong to the pool's policies, which outlive the learner.
+        hooks = [
+            arm.conservative.optimizer.register_step_pre_hook(arm.conservative)
+            for arm in self.arms
+            if arm.conservative is not None
+        ]
+        try:
+            yield
+        finally:
+            for hook in hooks:
+                hook.remove()
 
     def _make_arm(self, model: Any, ent_coef_init: float | None) -> Arm:
         policy = model.policy.to(self.device)
@@ -347,7 +453,15 @@ class HierarchicalSAC(SAC):
 
             arm.behaviour_anchor = BehaviourAnchor(arm.critic or policy.critic, reference_fn, self.behaviour_anchor)
             arm.critic = arm.behaviour_anchor
+        if self.conservative_coef > 0.0:
+            trained = arm.critic or policy.critic
+            arm.conservative = ConservativePenalty(trained, policy.actor, self._sample_replay, self.conservative_coef)
         return arm
+
+    def _sample_replay(self, batch_size: int) -> Any:
+        """A batch of the shared replay buffer (D_E and D_M mixed, as SAC's own)."""
+        assert self.replay_buffer is not None
+        return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
 
     def anchor_decay(self, t: int) -> float:
         """The anchors' share of their initial strength after real step t: 1 falling linearly to 0 over anchor_steps."""

@@ -69,6 +69,7 @@ ONLINE_ARGUMENTS = frozenset(
         "uncertainty_brake",
         "anchor_coef",
         "behaviour_anchor",
+        "conservative_coef",
         "anchor_steps",
         "eval_freq",
         "n_eval_episodes",
@@ -149,8 +150,13 @@ class HiP3:
         its pool policy's action (TD3+BC's regularizer and scale, :class:`~sb3_hip3.hip3.finetune.BehaviourAnchor`;
         TD3+BC's alpha = 2.5 is beta = 0.4), decaying to 0 over ``anchor_steps``; 0 (Alg. 1): none. Not in the paper:
         the pull on the pool policy's behaviour rather than on its weights (``anchor_coef``).
-    :param anchor_steps: both anchors fall linearly to 0 over this many real steps after the switch; ``None``:
-        constant.
+    :param conservative_coef: c >= 0: each arm's online critic loss gets CQL(H)'s penalty with weight c (Kumar et
+        al., 2020; :class:`~sb3_hip3.hip3.finetune.ConservativePenalty`), decaying to 0 over ``anchor_steps``; 0
+        (Alg. 1): plain SAC. Not in the paper: at the switch D_E and D_M hold only the pool policies' actions and the
+        plain critics extrapolate off them to the action box's corners, which the actors climb and fall
+        (``benchmarks/results/switch``).
+    :param anchor_steps: the anchors and the conservative penalty fall linearly to 0 over this many real steps after
+        the switch; ``None``: constant.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -206,6 +212,7 @@ class HiP3:
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         behaviour_anchor: float = 0.0,
+        conservative_coef: float = 0.0,
         anchor_steps: int | None = None,
         bc_steps: int = 0,
         eval_freq: int = 1000,
@@ -236,6 +243,8 @@ class HiP3:
             raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
         if uncertainty_brake < 0:
             raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
+        if conservative_coef < 0:
+            raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
@@ -269,6 +278,7 @@ class HiP3:
         self.online_objective = online_objective
         self.uncertainty_brake = uncertainty_brake
         self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
+        self.conservative_coef = conservative_coef
         self.bc_steps = bc_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -727,6 +737,7 @@ class HiP3:
             uncertainty_brake=self.uncertainty_brake,
             anchor_coef=self.anchor_coef,
             behaviour_anchor=self.behaviour_anchor,
+            conservative_coef=self.conservative_coef,
             anchor_steps=self.anchor_steps,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
