@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 import torch
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
+from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_hip3.common.bandits import make_bandit
@@ -624,8 +625,6 @@ def test_the_behaviour_anchor_subtracts_the_pull_to_the_pool_actions_from_the_ac
 
 
 def test_the_conservative_penalty_lowers_the_critic_off_the_batch_actions_and_raises_it_on_them():
-    from stable_baselines3 import SAC
-
     model = SAC("MlpPolicy", "Pendulum-v1", seed=0)
     critic, actor = model.policy.critic, model.policy.actor
     observations = torch.as_tensor(np.stack([model.observation_space.sample() for _ in range(32)]))
@@ -655,7 +654,7 @@ def test_the_conservative_penalty_lowers_the_critic_off_the_batch_actions_and_ra
 
 
 class PenaltyProbe(BaseCallback):
-    """The penalty's weight on the acting arm at two steps, and whether its optimizer is hooked while learning."""
+    """The penalty's weight on the acting arm at every real step, and whether its optimizer is hooked while learning."""
 
     def __init__(self) -> None:
         super().__init__()

@@ -372,12 +372,7 @@ class HierarchicalSAC(SAC):
                 arm = self.bandit.select(state)  # line 23
                 self.chosen_arms.append(arm)
                 self.select_arm(arm)
-                behaviour_anchor = self.arms[arm].behaviour_anchor
-                if behaviour_anchor is not None:
-                    behaviour_anchor.coef = self.behaviour_anchor * self.anchor_decay(t)
-                conservative = self.arms[arm].conservative
-                if conservative is not None:
-                    conservative.coef = self.conservative_coef * self.anchor_decay(t)
+                self._decay_regularizers(arm, t)  # not in Alg. 1 (0 by default)
                 # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
                 rollout = self.collect_rollouts(
                     self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
@@ -390,7 +385,8 @@ class HierarchicalSAC(SAC):
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
                 self.anchor(arm, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
                 self.arm_updates[arm] += self.gradient_steps
-                if conservative is not None:
+                conservative = self.arms[arm].conservative
+                if conservative is not None and conservative.coef > 0.0:
                     self.logger.record("train/conservative_penalty", conservative.last_value)
                 self.logger.record("bandit/arm", arm)
                 for k, updates in enumerate(self.arm_updates.tolist()):
@@ -462,6 +458,14 @@ class HierarchicalSAC(SAC):
         """A batch of the shared replay buffer (D_E and D_M mixed, as SAC's own)."""
         assert self.replay_buffer is not None
         return self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)
+
+    def _decay_regularizers(self, arm: int, t: int) -> None:
+        """Arm ``arm``'s behaviour anchor and conservative penalty at their weights for real step t."""
+        state = self.arms[arm]
+        if state.behaviour_anchor is not None:
+            state.behaviour_anchor.coef = self.behaviour_anchor * self.anchor_decay(t)
+        if state.conservative is not None:
+            state.conservative.coef = self.conservative_coef * self.anchor_decay(t)
 
     def anchor_decay(self, t: int) -> float:
         """The anchors' share of their initial strength after real step t: 1 falling linearly to 0 over anchor_steps."""
