@@ -35,6 +35,10 @@ can do that, and the variants take them apart:
   arm's critic, each critic update also lowering ``log mean exp Q(s, a)`` over uniform and current-policy actions
   (importance-weighted) and raising ``Q`` at the batch's own actions: whether the actor's run to the action corners
   is the critic extrapolating to actions no batch holds.
+- ``keep_pool``: HiP3's ``keep_pool_policies``: each top-K policy also a bandit arm as the pool left it, never
+  trained, beside its fine-tuned copy (PEX's policy expansion); the copy trains whenever either acts.
+- ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit's reward for a pick is the discounted sum of the h real
+  rewards from its step on, cut at the episode's end (1: the step's reward, Alg. 1 line 25).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
@@ -111,7 +115,8 @@ class ArmProbe(BaseCallback):
         learner = self.model
         alphas = [float(th.exp(arm.log_ent_coef.detach()).item()) for arm in learner.arms]
         predictors: list[tuple[str, Any, float]] = [("bandit", self.hip3, float(np.mean(alphas)))]
-        predictors += [(f"arm{k}", arm.policy, alphas[k]) for k, arm in enumerate(learner.arms)]
+        # A frozen pool policy (keep_pool) scores what its copy scored at step 0: not probed again.
+        predictors += [(f"arm{k}", arm.policy, alphas[k]) for k, arm in enumerate(learner.arms) if arm.copy_of is None]
         for name, predictor, alpha in predictors:
             ret, length, saturated, magnitude = self._score(predictor)
             self.rows.append({
@@ -255,6 +260,7 @@ NUMERIC_VARIANTS: dict[str, tuple[str, Callable[[str], Any]]] = {
     "topk_horizon": ("topk_horizon", int),
     "brake": ("uncertainty_brake", float),
     "lr": ("learning_rate", float),
+    "horizon": ("bandit_horizon", int),
 }
 
 
@@ -306,11 +312,12 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         "pessimistic_actor_only": _pessimistic_actor_only,
         "tradeoff": setting("online_objective", "tradeoff"),
         "keep_adam": _snapshot_adam,
+        "keep_pool": setting("keep_pool_policies", True),
     }
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, conservative<c>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, conservative<c>, horizon<h>, <a>+<b>"
         )
     return variants[name]
 

@@ -35,6 +35,12 @@ paper: &paper
   # too (the critics otherwise value the action box's corners no batch holds). 0: Alg. 1.
   conservative_coef: 0.0
   anchor_steps: null
+  # Not in the paper: each top-K policy also joins the bandit as it was at the switch, never trained, beside its
+  # fine-tuned copy (policy expansion, PEX); false: Alg. 1's K fine-tuned arms.
+  keep_pool_policies: false
+  # Not in the paper: the bandit's reward for a pick is the discounted sum of this many real rewards from its step
+  # on (cut at the episode's end); 1: the step's own reward (Alg. 1 line 25).
+  bandit_horizon: 1
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0

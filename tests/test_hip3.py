@@ -14,13 +14,19 @@ from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_hip3.common.bandits import make_bandit
+from sb3_hip3.common.bandits import LinUCB, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
-from sb3_hip3.hip3.finetune import BehaviourAnchor, ConservativePenalty, HierarchicalSAC, UncertaintyBrake
+from sb3_hip3.hip3.finetune import (
+    BanditReturns,
+    BehaviourAnchor,
+    ConservativePenalty,
+    HierarchicalSAC,
+    UncertaintyBrake,
+)
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
@@ -740,3 +746,87 @@ def test_online_arguments_are_hip3_arguments_the_offline_stage_does_not_read():
     assert not {"n_reference_vectors", "block_steps", "kappa", "mosaic_kwargs", "bc_steps", "offline_tau"} & (
         hip3_module.ONLINE_ARGUMENTS
     )
+
+
+def test_bandit_returns_are_the_discounted_rewards_of_each_picks_window_cut_at_the_episodes_end():
+    returns = BanditReturns(horizon=3, gamma=0.5)
+    contexts = [np.full(2, float(i)) for i in range(5)]
+    assert returns.add(0, contexts[0], 1.0, episode_end=False) == []
+    assert returns.add(1, contexts[1], 2.0, episode_end=False) == []
+    # The first pick's window is full: 1 + 0.5 * 2 + 0.25 * 4.
+    ((arm, context, value),) = returns.add(0, contexts[2], 4.0, episode_end=False)
+    assert (arm, value) == (0, 3.0) and context is contexts[0]
+    # The episode ends: every open window is scored with what it saw (2 + 0.5 * 4 + 0.25 * 8, 4 + 0.5 * 8, 8).
+    ready = returns.add(1, contexts[3], 8.0, episode_end=True)
+    assert [(arm, value) for arm, _, value in ready] == [(1, 6.0), (0, 8.0), (1, 8.0)]
+    assert not returns.pending
+    # Horizon 1 is Alg. 1 line 25: each step's own reward, at once.
+    one_step = BanditReturns(horizon=1, gamma=0.99)
+    assert [(arm, value) for arm, _, value in one_step.add(2, contexts[4], -1.5, episode_end=False)] == [(2, -1.5)]
+    with pytest.raises(ValueError, match="bandit_horizon"):
+        BanditReturns(horizon=0, gamma=0.99)
+    with pytest.raises(ValueError, match="bandit_horizon"):
+        HiP3("Hopper-v4", bandit_horizon=0)
+
+
+class UpdateRecorder(BaseCallback):
+    """Every bandit update of the online learner (arm, reward), and the learner itself."""
+
+    def _on_training_start(self) -> None:
+        self.updates: list[tuple[int, float]] = []
+        update = self.model.bandit.update
+
+        def record(arm, context, reward):
+            self.updates.append((arm, reward))
+            update(arm, context, reward)
+
+        self.model.bandit.update = record
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_a_bandit_horizon_credits_each_pick_with_the_rewards_that_follow_it(offline_hip3, tmp_path):
+    recorder = UpdateRecorder()
+    offline_hip3.bandit_horizon = 20
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=300, callback=recorder, log_dir=str(tmp_path))
+    finally:
+        offline_hip3.bandit_horizon = 1
+    learner = recorder.model
+    learner_steps = 300 - offline_hip3.topk_steps
+    # Every pick is scored once, in order, except the windows still open when the budget ran out.
+    assert len(recorder.updates) + len(learner.bandit_returns.pending) == learner_steps
+    assert [arm for arm, _ in recorder.updates] == learner.chosen_arms[: len(recorder.updates)]
+    # The first pick's reward is the discounted sum of the real rewards from its step on (D_E after the top-K steps).
+    buffer = learner.replay_buffer
+    start = offline_hip3.topk_steps
+    rewards, dones = buffer.rewards[start : start + 20, 0], buffer.dones[start : start + 20, 0]
+    end = int(np.argmax(dones)) + 1 if dones.any() else 20
+    expected = float(np.sum(rewards[:end] * 0.99 ** np.arange(end)))
+    assert recorder.updates[0][1] == pytest.approx(expected, rel=1e-5)
+
+
+def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offline_hip3, monkeypatch, tmp_path):
+    n_trained = TINY_HIP3["n_online_policies"]
+    # The bandit always picks the last arm: the frozen copy of the last top-K policy.
+    monkeypatch.setattr(LinUCB, "select", lambda self, context: self.n_arms - 1)
+    offline_hip3.keep_pool_policies = True
+    try:
+        offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
+    finally:
+        offline_hip3.keep_pool_policies = False
+    learner_steps = 300 - offline_hip3.topk_steps
+    assert len(offline_hip3.arm_models) == 2 * n_trained and offline_hip3.bandit.n_arms == 2 * n_trained
+    # Every step the frozen arm acted, its fine-tuned copy (arm K - 1) was trained; nothing else was.
+    expected_updates = np.zeros(2 * n_trained, dtype=np.int64)
+    expected_updates[n_trained - 1] = TINY_HIP3["gradient_steps"] * learner_steps
+    np.testing.assert_array_equal(offline_hip3.arm_updates, expected_updates)
+    # The kept policy is still one of the pool's snapshots, bit for bit; its copy has moved away from it.
+    frozen, trained = offline_hip3.arm_models[-1], offline_hip3.arm_models[n_trained - 1]
+
+    def same(a, b):
+        return all(torch.equal(p, q) for p, q in zip(a.policy.parameters(), b.policy.parameters()))
+
+    assert any(same(frozen, entry.load_model(device="cpu")) for entry in offline_hip3.pool)
+    assert any(not torch.equal(a, b) for a, b in zip(trained.policy.actor.parameters(), frozen.policy.actor.parameters()))

@@ -61,6 +61,8 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "behaviour_anchor": 0.0,
     "conservative_coef": 0.0,
     "anchor_steps": None,
+    "keep_pool_policies": False,
+    "bandit_horizon": 1,
     "bc_steps": 0,
 }
 

@@ -10,6 +10,7 @@ pieces do the acting and storing (``collect_rollouts``, one step) and the update
 
 import contextlib
 import copy
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -221,6 +222,48 @@ class ConservativePenalty:
         self.last_value = float(value.detach())
 
 
+class BanditReturns:
+    """
+    The bandit's reward for each of its picks: the discounted sum of the ``horizon`` real rewards from the pick's step
+    on, ``sum_{i < horizon} gamma^i r_{t+i}``, cut where the episode ends; horizon 1 is the step's own reward (Alg. 1
+    line 25).
+
+    With a longer horizon the bandit estimates what a pick leads to, not what it earns at once: on a terminating task
+    a pick that earns more now and falls soon after (Hopper: forward speed before a fall) is rated below one that
+    stays up. A pick is scored once its window is complete, so the bandit learns ``horizon - 1`` steps later (at once
+    where the episode ends).
+
+    :param horizon: real steps per window, >= 1.
+    :param gamma: discount within the window, in (0, 1].
+    """
+
+    def __init__(self, horizon: int, gamma: float) -> None:
+        if horizon < 1:
+            raise ValueError(f"bandit_horizon counts real steps, >= 1: got {horizon}")
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma}")
+        self.horizon, self.gamma = horizon, gamma
+        #: Open windows, oldest first: [arm, context, discounted sum so far, next reward's weight, rewards summed].
+        self.pending: deque[list[Any]] = deque()
+
+    def add(self, arm: int, context: np.ndarray, reward: float, episode_end: bool) -> list[tuple[int, np.ndarray, float]]:
+        """
+        Open the window of the pick ``arm`` at ``context`` and add this step's reward to every open window.
+
+        :return: the (arm, context, reward) the bandit learns from now, oldest pick first.
+        """
+        self.pending.append([arm, context, 0.0, 1.0, 0])
+        for window in self.pending:
+            window[2] += window[3] * reward
+            window[3] *= self.gamma
+            window[4] += 1
+        ready = []
+        while self.pending and (episode_end or self.pending[0][4] >= self.horizon):
+            picked, picked_context, total, _, _ = self.pending.popleft()
+            ready.append((picked, picked_context, total))
+        return ready
+
+
 @dataclass
 class Arm:
     """
@@ -241,6 +284,8 @@ class Arm:
     behaviour_anchor: BehaviourAnchor | None = None
     #: CQL's penalty on the critic SAC trains (``conservative_coef > 0``).
     conservative: ConservativePenalty | None = None
+    #: A pool policy kept as it was at the switch: the index of its fine-tuned copy, which trains when this arm acts.
+    copy_of: int | None = None
 
 
 class HierarchicalSAC(SAC):
@@ -281,6 +326,13 @@ class HierarchicalSAC(SAC):
         does; 0 (default, Alg. 1): plain SAC.
     :param anchor_steps: b_t, beta_t and c_t fall linearly from b_0, beta_0 and c_0 to 0 over this many real steps
         after the switch; ``None``: constant.
+    :param frozen_models: pool policies kept as they are, as further bandit arms: arm ``len(arm_models) + k`` acts
+        with ``frozen_models[k]``'s policy, never trains, and the step it acts trains arm k, its fine-tuned copy (so
+        ``frozen_models[k]`` is ``arm_models[k]`` at the switch). Policy expansion (PEX; Zhang et al., 2023): the
+        pool policy stays available while its copy learns, and the bandit decides per state which acts. Empty
+        (default, Alg. 1): every arm trains.
+    :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from
+        its step on, cut at the episode's end (:class:`BanditReturns`); 1 (default, Alg. 1 line 25): the step's reward.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -300,6 +352,8 @@ class HierarchicalSAC(SAC):
         behaviour_anchor: float = 0.0,
         conservative_coef: float = 0.0,
         anchor_steps: int | None = None,
+        frozen_models: Sequence[Any] = (),
+        bandit_horizon: int = 1,
         **kwargs: Any,
     ) -> None:
         if uncertainty_brake < 0.0:
@@ -316,8 +370,10 @@ class HierarchicalSAC(SAC):
             raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
         if len(arm_models) == 0:
             raise ValueError("HierarchicalSAC needs at least one arm")
-        if bandit.n_arms != len(arm_models):
-            raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models)} policies")
+        if len(frozen_models) > len(arm_models):
+            raise ValueError(f"{len(frozen_models)} frozen policies for {len(arm_models)} arms: each needs a fine-tuned copy")
+        if bandit.n_arms != len(arm_models) + len(frozen_models):
+            raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models) + len(frozen_models)} policies")
         first = arm_models[0]
         kwargs.setdefault("policy_kwargs", first.policy_kwargs)
         super().__init__(type(first.policy), env, train_freq=1, learning_starts=0, **kwargs)
@@ -333,6 +389,8 @@ class HierarchicalSAC(SAC):
         self.bandit = bandit
         self.dyna = dyna
         self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
+        self.arms += [self._make_frozen_arm(model, k) for k, model in enumerate(frozen_models)]
+        self.bandit_returns = BanditReturns(bandit_horizon, self.gamma)
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
         #: The bandit's probabilities over arms at every step (T, K) and the arm chosen (T,): Fig. 6/12's heat map.
@@ -372,7 +430,6 @@ class HierarchicalSAC(SAC):
                 arm = self.bandit.select(state)  # line 23
                 self.chosen_arms.append(arm)
                 self.select_arm(arm)
-                self._decay_regularizers(arm, t)  # not in Alg. 1 (0 by default)
                 # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
                 rollout = self.collect_rollouts(
                     self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
@@ -380,12 +437,18 @@ class HierarchicalSAC(SAC):
                 )  # fmt: skip
                 if not rollout.continue_training:
                     break
-                reward = float(self.replay_buffer.rewards[(self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size, 0])
-                self.bandit.update(arm, state, reward)  # line 25
+                index = (self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size
+                reward, episode_end = float(self.replay_buffer.rewards[index, 0]), bool(self.replay_buffer.dones[index, 0])
+                for picked, context, value in self.bandit_returns.add(arm, state, reward, episode_end):
+                    self.bandit.update(picked, context, value)  # line 25
+                trained = self.trained_arm(arm)
+                if trained != arm:
+                    self.select_arm(trained)
+                self._decay_regularizers(trained, t)  # not in Alg. 1 (0 by default)
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
-                self.anchor(arm, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
-                self.arm_updates[arm] += self.gradient_steps
-                conservative = self.arms[arm].conservative
+                self.anchor(trained, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
+                self.arm_updates[trained] += self.gradient_steps
+                conservative = self.arms[trained].conservative
                 if conservative is not None and conservative.coef > 0.0:
                     self.logger.record("train/conservative_penalty", conservative.last_value)
                 self.logger.record("bandit/arm", arm)
@@ -453,6 +516,17 @@ class HierarchicalSAC(SAC):
             trained = arm.critic or policy.critic
             arm.conservative = ConservativePenalty(trained, policy.actor, self._sample_replay, self.conservative_coef)
         return arm
+
+    def _make_frozen_arm(self, model: Any, copy_index: int) -> Arm:
+        """A pool policy that acts and never trains; its temperature is its copy's (read by nothing while it acts)."""
+        policy = model.policy.to(self.device).requires_grad_(False)
+        twin = self.arms[copy_index]
+        return Arm(policy, twin.log_ent_coef, twin.ent_coef_optimizer, copy_of=copy_index)
+
+    def trained_arm(self, arm: int) -> int:
+        """The arm line 27 trains after arm ``arm`` acted: itself, or a frozen pool policy's fine-tuned copy."""
+        copy_of = self.arms[arm].copy_of
+        return arm if copy_of is None else copy_of
 
     def _sample_replay(self, batch_size: int) -> Any:
         """A batch of the shared replay buffer (D_E and D_M mixed, as SAC's own)."""

@@ -71,6 +71,8 @@ ONLINE_ARGUMENTS = frozenset(
         "behaviour_anchor",
         "conservative_coef",
         "anchor_steps",
+        "keep_pool_policies",
+        "bandit_horizon",
         "eval_freq",
         "n_eval_episodes",
     )
@@ -157,6 +159,14 @@ class HiP3:
         (``benchmarks/results/switch``).
     :param anchor_steps: the anchors and the conservative penalty fall linearly to 0 over this many real steps after
         the switch; ``None``: constant.
+    :param keep_pool_policies: every top-K policy also joins the bandit as it was at the switch, never trained, next to
+        its fine-tuned copy (2K arms; the copy trains whenever either acts): policy expansion (PEX; Zhang et al.,
+        2023), not in the paper. The bandit can keep a pool policy where its copy has not caught up yet. ``False``
+        (Alg. 1): K arms, all fine-tuned.
+    :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from its
+        step on, cut at the episode's end (:class:`~sb3_hip3.hip3.finetune.BanditReturns`); 1 (Alg. 1 line 25): the
+        step's own reward, which on a terminating task rates a policy that speeds up before it falls above one that
+        stays up. Not in the paper.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -214,6 +224,8 @@ class HiP3:
         behaviour_anchor: float = 0.0,
         conservative_coef: float = 0.0,
         anchor_steps: int | None = None,
+        keep_pool_policies: bool = False,
+        bandit_horizon: int = 1,
         bc_steps: int = 0,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
@@ -245,6 +257,8 @@ class HiP3:
             raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
         if conservative_coef < 0:
             raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
+        if bandit_horizon < 1:
+            raise ValueError(f"bandit_horizon counts real steps, >= 1: got {bandit_horizon}")
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
@@ -279,6 +293,7 @@ class HiP3:
         self.uncertainty_brake = uncertainty_brake
         self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
         self.conservative_coef = conservative_coef
+        self.keep_pool_policies, self.bandit_horizon = keep_pool_policies, bandit_horizon
         self.bc_steps = bc_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -588,6 +603,9 @@ class HiP3:
         online_ensemble = copy_ensemble(self.ensemble)
 
         self.arm_models, self.topk_steps, topk_transitions = self._select_online_policies(venv)  # line 15
+        if self.keep_pool_policies:
+            # Arm K + k: arm k as the pool left it (not in Alg. 1).
+            self.arm_models += [self._copy_model(model) for model in self.arm_models]
         if self.topk_steps >= total_timesteps:
             raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
         obs_dim = int(np.prod(self.observation_space.shape))
@@ -683,6 +701,13 @@ class HiP3:
         models = [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen]
         return models, steps, transitions
 
+    def _copy_model(self, model: SAC) -> SAC:
+        """An independent copy of a pool model (through its SB3 zip)."""
+        buffer = io.BytesIO()
+        model.save(buffer)
+        buffer.seek(0)
+        return self.pool_algorithm.load(buffer, device=self.device)
+
     def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, list[Transition]]:
         """
         Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and their transitions.
@@ -725,8 +750,9 @@ class HiP3:
         self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str, utility_fn: UtilityFn | None
     ) -> HierarchicalSAC:
         assert self.bandit is not None
+        n_trained = self.n_online_policies
         learner = HierarchicalSAC(
-            self.arm_models,
+            self.arm_models[:n_trained],
             venv,
             self.bandit,
             dyna,
@@ -739,6 +765,8 @@ class HiP3:
             behaviour_anchor=self.behaviour_anchor,
             conservative_coef=self.conservative_coef,
             anchor_steps=self.anchor_steps,
+            frozen_models=self.arm_models[n_trained:],
+            bandit_horizon=self.bandit_horizon,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             batch_size=self.batch_size,
