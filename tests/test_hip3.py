@@ -13,6 +13,7 @@ import torch
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_hip3.common.bandits import LinUCB, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS
@@ -809,8 +810,8 @@ def test_a_bandit_horizon_credits_each_pick_with_the_rewards_that_follow_it(offl
 
 def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offline_hip3, monkeypatch, tmp_path):
     n_trained = TINY_HIP3["n_online_policies"]
-    # The bandit always picks the last arm: the frozen copy of the last top-K policy.
-    monkeypatch.setattr(LinUCB, "select", lambda self, context: self.n_arms - 1)
+    # The bandit always picks arm K - 1: the last top-K policy as the pool left it.
+    monkeypatch.setattr(LinUCB, "select", lambda self, context: n_trained - 1)
     offline_hip3.keep_pool_policies = True
     try:
         offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
@@ -818,15 +819,27 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
         offline_hip3.keep_pool_policies = False
     learner_steps = 300 - offline_hip3.topk_steps
     assert len(offline_hip3.arm_models) == 2 * n_trained and offline_hip3.bandit.n_arms == 2 * n_trained
-    # Every step the frozen arm acted, its fine-tuned copy (arm K - 1) was trained; nothing else was.
+    # Every step the frozen arm acted, its fine-tuned copy (arm 2K - 1) was trained; nothing else was.
     expected_updates = np.zeros(2 * n_trained, dtype=np.int64)
-    expected_updates[n_trained - 1] = TINY_HIP3["gradient_steps"] * learner_steps
+    expected_updates[-1] = TINY_HIP3["gradient_steps"] * learner_steps
     np.testing.assert_array_equal(offline_hip3.arm_updates, expected_updates)
     # The kept policy is still one of the pool's snapshots, bit for bit; its copy has moved away from it.
-    frozen, trained = offline_hip3.arm_models[-1], offline_hip3.arm_models[n_trained - 1]
+    frozen, trained = offline_hip3.arm_models[n_trained - 1], offline_hip3.arm_models[-1]
 
     def same(a, b):
         return all(torch.equal(p, q) for p, q in zip(a.policy.parameters(), b.policy.parameters()))
 
     assert any(same(frozen, entry.load_model(device="cpu")) for entry in offline_hip3.pool)
     assert any(not torch.equal(a, b) for a, b in zip(trained.policy.actor.parameters(), frozen.policy.actor.parameters()))
+
+
+def test_the_online_learner_builds_no_policy_of_its_own():
+    arms = [SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16]}, seed=seed) for seed in (0, 1)]
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    rng_state = torch.random.get_rng_state()
+    learner = HierarchicalSAC(arms, env, make_bandit("linucb", 2, 3), dyna=None, buffer_size=100)
+    # No network was initialized: the global RNG is where the arms left it, and SB3 acts with the first arm's policy.
+    assert torch.equal(torch.random.get_rng_state(), rng_state)
+    assert learner.policy is arms[0].policy and learner.policy_class is type(arms[0].policy)
+    learner.select_arm(1)
+    assert learner.policy is arms[1].policy and learner.critic_target is arms[1].policy.critic_target

@@ -59,6 +59,13 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     },
     # The online critic: plain SAC (Alg. 1 line 27) or CQL(H)'s penalty on it (CQL's own D4RL weight is 5).
     "critic": {f"critic={name}": {"conservative_coef": coef} for name, coef in (("sac", 0.0), ("cql1", 1.0), ("cql5", 5.0))},
+    # Not in the paper: the pool policies kept as frozen bandit arms beside their fine-tuned copies (PEX), and the
+    # bandit's reward over the next 100 real steps rather than the step's own (Alg. 1 line 25).
+    "arms": {
+        "arms=finetuned": {},
+        "arms=finetuned+pool": {"keep_pool_policies": True},
+        "arms=finetuned+pool, horizon 100": {"keep_pool_policies": True, "bandit_horizon": 100},
+    },
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
     # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
     "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},

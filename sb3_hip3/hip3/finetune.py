@@ -326,11 +326,12 @@ class HierarchicalSAC(SAC):
         does; 0 (default, Alg. 1): plain SAC.
     :param anchor_steps: b_t, beta_t and c_t fall linearly from b_0, beta_0 and c_0 to 0 over this many real steps
         after the switch; ``None``: constant.
-    :param frozen_models: pool policies kept as they are, as further bandit arms: arm ``len(arm_models) + k`` acts
-        with ``frozen_models[k]``'s policy, never trains, and the step it acts trains arm k, its fine-tuned copy (so
-        ``frozen_models[k]`` is ``arm_models[k]`` at the switch). Policy expansion (PEX; Zhang et al., 2023): the
-        pool policy stays available while its copy learns, and the bandit decides per state which acts. Empty
-        (default, Alg. 1): every arm trains.
+    :param frozen_models: pool policies kept as they are, as the first bandit arms: arm k < ``len(frozen_models)``
+        acts with ``frozen_models[k]``'s policy and never trains, and the step it acts trains arm
+        ``len(frozen_models) + k``, its fine-tuned copy (so ``frozen_models[k]`` is ``arm_models[k]`` at the switch).
+        Policy expansion (PEX; Zhang et al., 2023): the pool policy stays available while its copy learns, and the
+        bandit decides per state which acts; first, so that the bandit's ties (before it has learned anything) go to
+        the pool's best policy as it is. Empty (default, Alg. 1): every arm trains.
     :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from
         its step on, cut at the episode's end (:class:`BanditReturns`); 1 (default, Alg. 1 line 25): the step's reward.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
@@ -376,7 +377,14 @@ class HierarchicalSAC(SAC):
             raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models) + len(frozen_models)} policies")
         first = arm_models[0]
         kwargs.setdefault("policy_kwargs", first.policy_kwargs)
-        super().__init__(type(first.policy), env, train_freq=1, learning_starts=0, **kwargs)
+
+        def first_arms_policy(*args: Any, **policy_kwargs: Any) -> BasePolicy:
+            # SAC's _setup_model builds its policy from this: the first arm's own, so no network is initialized that
+            # no arm uses (which would also move the global RNG).
+            return cast(BasePolicy, first.policy)
+
+        super().__init__(first_arms_policy, env, train_freq=1, learning_starts=0, **kwargs)  # type: ignore[arg-type]
+        self.policy_class = type(first.policy)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
         if tradeoff and not isinstance(self.replay_buffer, MixedReplayBuffer):
@@ -388,8 +396,10 @@ class HierarchicalSAC(SAC):
         self.conservative_coef = conservative_coef
         self.bandit = bandit
         self.dyna = dyna
-        self.arms = [self._make_arm(model, ent_coef_init) for model in arm_models]
-        self.arms += [self._make_frozen_arm(model, k) for k, model in enumerate(frozen_models)]
+        trained = [self._make_arm(model, ent_coef_init) for model in arm_models]
+        n_frozen = len(frozen_models)
+        self.arms = [self._make_frozen_arm(model, trained[k], n_frozen + k) for k, model in enumerate(frozen_models)]
+        self.arms += trained
         self.bandit_returns = BanditReturns(bandit_horizon, self.gamma)
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
@@ -517,11 +527,10 @@ class HierarchicalSAC(SAC):
             arm.conservative = ConservativePenalty(trained, policy.actor, self._sample_replay, self.conservative_coef)
         return arm
 
-    def _make_frozen_arm(self, model: Any, copy_index: int) -> Arm:
+    def _make_frozen_arm(self, model: Any, twin: Arm, twin_index: int) -> Arm:
         """A pool policy that acts and never trains; its temperature is its copy's (read by nothing while it acts)."""
         policy = model.policy.to(self.device).requires_grad_(False)
-        twin = self.arms[copy_index]
-        return Arm(policy, twin.log_ent_coef, twin.ent_coef_optimizer, copy_of=copy_index)
+        return Arm(policy, twin.log_ent_coef, twin.ent_coef_optimizer, copy_of=twin_index)
 
     def trained_arm(self, arm: int) -> int:
         """The arm line 27 trains after arm ``arm`` acted: itself, or a frozen pool policy's fine-tuned copy."""

@@ -160,9 +160,9 @@ class HiP3:
     :param anchor_steps: the anchors and the conservative penalty fall linearly to 0 over this many real steps after
         the switch; ``None``: constant.
     :param keep_pool_policies: every top-K policy also joins the bandit as it was at the switch, never trained, next to
-        its fine-tuned copy (2K arms; the copy trains whenever either acts): policy expansion (PEX; Zhang et al.,
-        2023), not in the paper. The bandit can keep a pool policy where its copy has not caught up yet. ``False``
-        (Alg. 1): K arms, all fine-tuned.
+        its fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy, which trains whenever either acts):
+        policy expansion (PEX; Zhang et al., 2023), not in the paper. The bandit can keep a pool policy where its
+        copy has not caught up yet. ``False`` (Alg. 1): K arms, all fine-tuned.
     :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from its
         step on, cut at the episode's end (:class:`~sb3_hip3.hip3.finetune.BanditReturns`); 1 (Alg. 1 line 25): the
         step's own reward, which on a terminating task rates a policy that speeds up before it falls above one that
@@ -604,8 +604,8 @@ class HiP3:
 
         self.arm_models, self.topk_steps, topk_transitions = self._select_online_policies(venv)  # line 15
         if self.keep_pool_policies:
-            # Arm K + k: arm k as the pool left it (not in Alg. 1).
-            self.arm_models += [self._copy_model(model) for model in self.arm_models]
+            # Arm k: top-K policy k as the pool left it, arm K + k its fine-tuned copy (not in Alg. 1).
+            self.arm_models = [self._copy_model(model) for model in self.arm_models] + self.arm_models
         if self.topk_steps >= total_timesteps:
             raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
         obs_dim = int(np.prod(self.observation_space.shape))
@@ -750,9 +750,9 @@ class HiP3:
         self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str, utility_fn: UtilityFn | None
     ) -> HierarchicalSAC:
         assert self.bandit is not None
-        n_trained = self.n_online_policies
+        n_frozen = self.n_online_policies if self.keep_pool_policies else 0
         learner = HierarchicalSAC(
-            self.arm_models[:n_trained],
+            self.arm_models[n_frozen:],
             venv,
             self.bandit,
             dyna,
@@ -765,7 +765,7 @@ class HiP3:
             behaviour_anchor=self.behaviour_anchor,
             conservative_coef=self.conservative_coef,
             anchor_steps=self.anchor_steps,
-            frozen_models=self.arm_models[n_trained:],
+            frozen_models=self.arm_models[:n_frozen],
             bandit_horizon=self.bandit_horizon,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
