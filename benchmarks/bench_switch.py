@@ -37,8 +37,8 @@ can do that, and the variants take them apart:
   is the critic extrapolating to actions no batch holds.
 - ``keep_pool``: HiP3's ``keep_pool_policies``: each top-K policy also a bandit arm as the pool left it, never
   trained, beside its fine-tuned copy (PEX's policy expansion); the copy trains whenever either acts.
-- ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit's reward for a pick is the discounted sum of the h real
-  rewards from its step on, cut at the episode's end (1: the step's reward, Alg. 1 line 25).
+- ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit chooses every h real steps (and at each episode's start),
+  its choice acts for those steps and is rewarded with their discounted return (1: a choice per step, Alg. 1).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);

@@ -38,8 +38,8 @@ paper: &paper
   # Not in the paper: each top-K policy also joins the bandit as it was at the switch, never trained, beside its
   # fine-tuned copy (policy expansion, PEX); false: Alg. 1's K fine-tuned arms.
   keep_pool_policies: false
-  # Not in the paper: the bandit's reward for a pick is the discounted sum of this many real rewards from its step
-  # on (cut at the episode's end); 1: the step's own reward (Alg. 1 line 25).
+  # Not in the paper: the bandit chooses every this many real steps (and at each episode's start), its choice acts
+  # for those steps and is rewarded with their discounted return; 1: a choice per step (Alg. 1 lines 23, 25).
   bandit_horizon: 1
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.

@@ -22,9 +22,9 @@ from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
 from sb3_hip3.hip3.finetune import (
-    BanditReturns,
     BehaviourAnchor,
     ConservativePenalty,
+    HeldChoice,
     HierarchicalSAC,
     UncertaintyBrake,
 )
@@ -749,23 +749,25 @@ def test_online_arguments_are_hip3_arguments_the_offline_stage_does_not_read():
     )
 
 
-def test_bandit_returns_are_the_discounted_rewards_of_each_picks_window_cut_at_the_episodes_end():
-    returns = BanditReturns(horizon=3, gamma=0.5)
-    contexts = [np.full(2, float(i)) for i in range(5)]
-    assert returns.add(0, contexts[0], 1.0, episode_end=False) == []
-    assert returns.add(1, contexts[1], 2.0, episode_end=False) == []
-    # The first pick's window is full: 1 + 0.5 * 2 + 0.25 * 4.
-    ((arm, context, value),) = returns.add(0, contexts[2], 4.0, episode_end=False)
-    assert (arm, value) == (0, 3.0) and context is contexts[0]
-    # The episode ends: every open window is scored with what it saw (2 + 0.5 * 4 + 0.25 * 8, 4 + 0.5 * 8, 8).
-    ready = returns.add(1, contexts[3], 8.0, episode_end=True)
-    assert [(arm, value) for arm, _, value in ready] == [(1, 6.0), (0, 8.0), (1, 8.0)]
-    assert not returns.pending
-    # Horizon 1 is Alg. 1 line 25: each step's own reward, at once.
-    one_step = BanditReturns(horizon=1, gamma=0.99)
-    assert [(arm, value) for arm, _, value in one_step.add(2, contexts[4], -1.5, episode_end=False)] == [(2, -1.5)]
+def test_a_held_choice_is_rewarded_with_the_discounted_return_of_its_steps_cut_at_the_episodes_end():
+    choice = HeldChoice(horizon=3, gamma=0.5)
+    context = np.ones(2)
+    choice.hold(1, context)
+    assert choice.add(1.0, episode_end=False) is None and choice.add(2.0, episode_end=False) is None
+    # Three steps: 1 + 0.5 * 2 + 0.25 * 4, and nothing is held any more.
+    arm, chosen_at, value = choice.add(4.0, episode_end=False)
+    assert (arm, value) == (1, 3.0) and chosen_at is context and choice.arm is None
+    # An episode's end closes the choice early with what it earned.
+    choice.hold(0, context)
+    assert choice.add(8.0, episode_end=True)[::2] == (0, 8.0)
+    # Horizon 1 is Alg. 1: each step's own reward.
+    one_step = HeldChoice(horizon=1, gamma=0.99)
+    one_step.hold(2, context)
+    assert one_step.add(-1.5, episode_end=False)[::2] == (2, -1.5)
+    with pytest.raises(RuntimeError, match="hold"):
+        one_step.add(1.0, episode_end=False)
     with pytest.raises(ValueError, match="bandit_horizon"):
-        BanditReturns(horizon=0, gamma=0.99)
+        HeldChoice(horizon=0, gamma=0.99)
     with pytest.raises(ValueError, match="bandit_horizon"):
         HiP3("Hopper-v4", bandit_horizon=0)
 
@@ -787,25 +789,44 @@ class UpdateRecorder(BaseCallback):
         return True
 
 
-def test_a_bandit_horizon_credits_each_pick_with_the_rewards_that_follow_it(offline_hip3, tmp_path):
+def test_a_bandit_horizon_holds_each_choice_and_credits_it_with_its_return(offline_hip3, tmp_path):
     recorder = UpdateRecorder()
-    offline_hip3.bandit_horizon = 20
+    horizon = 20
+    offline_hip3.bandit_horizon = horizon
     try:
         offline_hip3.finetune("Hopper-v4", total_timesteps=300, callback=recorder, log_dir=str(tmp_path))
+        learner = recorder.model
+        buffer, start = learner.replay_buffer, offline_hip3.topk_steps
+        stored = buffer.buffer_size if buffer.full else buffer.pos  # D_E holds the whole budget: no step overwritten
+        rewards, dones = buffer.rewards[start:stored, 0], buffer.dones[start:stored, 0].astype(bool)
+        # Replay the choices: one every `horizon` steps or at an episode's start, its return over its own steps.
+        expected, arms, t = [], np.asarray(learner.chosen_arms), 0
+        while t < len(rewards):
+            end = t
+            while end - t < horizon - 1 and not dones[end] and end + 1 < len(rewards):
+                end += 1
+            assert (arms[t : end + 1] == arms[t]).all()
+            if end - t == horizon - 1 or dones[end]:
+                expected.append((arms[t], float(np.sum(rewards[t : end + 1] * 0.99 ** np.arange(end + 1 - t)))))
+            t = end + 1
+        assert len(recorder.updates) == len(expected) > 1
+        for (arm, value), (expected_arm, expected_value) in zip(recorder.updates, expected):
+            assert arm == expected_arm and value == pytest.approx(expected_value, rel=1e-5)
+        # predict() holds a choice for `horizon` calls too, and chooses afresh at an episode's start.
+        obs = np.stack([gym.make("Hopper-v4").reset(seed=s)[0] for s in range(3)])
+        _, (held_arms, left) = offline_hip3.predict(obs, episode_start=np.ones(3, dtype=bool))
+        np.testing.assert_array_equal(left, horizon - 1)
+        offline_hip3.bandit.probabilities = lambda observations: np.eye(offline_hip3.bandit.n_arms)[
+            np.full(len(np.atleast_2d(observations)), offline_hip3.bandit.n_arms - 1)
+        ]
+        _, (still, _) = offline_hip3.predict(obs, state=(held_arms, left), episode_start=np.zeros(3, dtype=bool))
+        np.testing.assert_array_equal(still, held_arms)
+        _, (fresh, _) = offline_hip3.predict(obs, state=(held_arms, left), episode_start=np.ones(3, dtype=bool))
+        np.testing.assert_array_equal(fresh, offline_hip3.bandit.n_arms - 1)
     finally:
         offline_hip3.bandit_horizon = 1
-    learner = recorder.model
-    learner_steps = 300 - offline_hip3.topk_steps
-    # Every pick is scored once, in order, except the windows still open when the budget ran out.
-    assert len(recorder.updates) + len(learner.bandit_returns.pending) == learner_steps
-    assert [arm for arm, _ in recorder.updates] == learner.chosen_arms[: len(recorder.updates)]
-    # The first pick's reward is the discounted sum of the real rewards from its step on (D_E after the top-K steps).
-    buffer = learner.replay_buffer
-    start = offline_hip3.topk_steps
-    rewards, dones = buffer.rewards[start : start + 20, 0], buffer.dones[start : start + 20, 0]
-    end = int(np.argmax(dones)) + 1 if dones.any() else 20
-    expected = float(np.sum(rewards[:end] * 0.99 ** np.arange(end)))
-    assert recorder.updates[0][1] == pytest.approx(expected, rel=1e-5)
+        if offline_hip3.bandit is not None:
+            offline_hip3.bandit.__dict__.pop("probabilities", None)
 
 
 def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offline_hip3, monkeypatch, tmp_path):

@@ -60,7 +60,7 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # The online critic: plain SAC (Alg. 1 line 27) or CQL(H)'s penalty on it (CQL's own D4RL weight is 5).
     "critic": {f"critic={name}": {"conservative_coef": coef} for name, coef in (("sac", 0.0), ("cql1", 1.0), ("cql5", 5.0))},
     # Not in the paper: the pool policies kept as frozen bandit arms beside their fine-tuned copies (PEX), and the
-    # bandit's reward over the next 100 real steps rather than the step's own (Alg. 1 line 25).
+    # bandit's choice held for 100 real steps and rewarded with their return (Alg. 1 lines 23, 25: one step).
     "arms": {
         "arms=finetuned": {},
         "arms=finetuned+pool": {"keep_pool_policies": True},

@@ -10,7 +10,6 @@ pieces do the acting and storing (``collect_rollouts``, one step) and the update
 
 import contextlib
 import copy
-from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
@@ -222,19 +221,20 @@ class ConservativePenalty:
         self.last_value = float(value.detach())
 
 
-class BanditReturns:
+class HeldChoice:
     """
-    The bandit's reward for each of its picks: the discounted sum of the ``horizon`` real rewards from the pick's step
-    on, ``sum_{i < horizon} gamma^i r_{t+i}``, cut where the episode ends; horizon 1 is the step's own reward (Alg. 1
-    line 25).
+    The bandit's choice held for ``horizon`` real steps, or to the episode's end if that comes first; the bandit's
+    reward for it is the discounted return of those steps, ``sum_{i < n} gamma^i r_{t+i}``. Horizon 1 is Alg. 1 as
+    written: a choice per step (line 23), rewarded with the step's own reward (line 25).
 
-    With a longer horizon the bandit estimates what a pick leads to, not what it earns at once: on a terminating task
-    a pick that earns more now and falls soon after (Hopper: forward speed before a fall) is rated below one that
-    stays up. A pick is scored once its window is complete, so the bandit learns ``horizon - 1`` steps later (at once
-    where the episode ends).
+    Why hold it: on a terminating task the step's own reward rates a policy that speeds up before it falls above one
+    that stays up (Hopper: forward speed before a fall). A return after a per-step choice cannot repair that, since
+    it is mostly the next steps' choices' doing: measured with frozen pool policies as arms, the bandit then kept them
+    on one seed of two (``benchmarks/results/switch/pool-arms``). Held for H steps, a choice is credited with what its
+    own arm did.
 
-    :param horizon: real steps per window, >= 1.
-    :param gamma: discount within the window, in (0, 1].
+    :param horizon: real steps per choice, >= 1.
+    :param gamma: discount of the rewards within a choice, in (0, 1].
     """
 
     def __init__(self, horizon: int, gamma: float) -> None:
@@ -243,25 +243,32 @@ class BanditReturns:
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {gamma}")
         self.horizon, self.gamma = horizon, gamma
-        #: Open windows, oldest first: [arm, context, discounted sum so far, next reward's weight, rewards summed].
-        self.pending: deque[list[Any]] = deque()
+        #: The held arm (None: the next step chooses) and the context it was chosen in.
+        self.arm: int | None = None
+        self.context = np.zeros(0)
+        self._return, self._weight, self._steps = 0.0, 1.0, 0
 
-    def add(self, arm: int, context: np.ndarray, reward: float, episode_end: bool) -> list[tuple[int, np.ndarray, float]]:
-        """
-        Open the window of the pick ``arm`` at ``context`` and add this step's reward to every open window.
+    def hold(self, arm: int, context: np.ndarray) -> None:
+        """Start holding ``arm``, chosen at ``context``."""
+        self.arm, self.context = arm, context
+        self._return, self._weight, self._steps = 0.0, 1.0, 0
 
-        :return: the (arm, context, reward) the bandit learns from now, oldest pick first.
+    def add(self, reward: float, episode_end: bool) -> tuple[int, np.ndarray, float] | None:
         """
-        self.pending.append([arm, context, 0.0, 1.0, 0])
-        for window in self.pending:
-            window[2] += window[3] * reward
-            window[3] *= self.gamma
-            window[4] += 1
-        ready = []
-        while self.pending and (episode_end or self.pending[0][4] >= self.horizon):
-            picked, picked_context, total, _, _ = self.pending.popleft()
-            ready.append((picked, picked_context, total))
-        return ready
+        Add the held arm's reward for one real step.
+
+        :return: (arm, context, discounted return) once the choice is over (then nothing is held), else None.
+        """
+        if self.arm is None:
+            raise RuntimeError("add() before hold(): no choice is held")
+        self._return += self._weight * reward
+        self._weight *= self.gamma
+        self._steps += 1
+        if self._steps < self.horizon and not episode_end:
+            return None
+        finished = (self.arm, self.context, self._return)
+        self.arm = None
+        return finished
 
 
 @dataclass
@@ -332,8 +339,9 @@ class HierarchicalSAC(SAC):
         Policy expansion (PEX; Zhang et al., 2023): the pool policy stays available while its copy learns, and the
         bandit decides per state which acts; first, so that the bandit's ties (before it has learned anything) go to
         the pool's best policy as it is. Empty (default, Alg. 1): every arm trains.
-    :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from
-        its step on, cut at the episode's end (:class:`BanditReturns`); 1 (default, Alg. 1 line 25): the step's reward.
+    :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), the arm it
+        chose acts for those steps and its reward is their discounted return (:class:`HeldChoice`); 1 (default, Alg. 1
+        lines 23 and 25): a choice per step, rewarded with the step's reward.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -400,7 +408,7 @@ class HierarchicalSAC(SAC):
         n_frozen = len(frozen_models)
         self.arms = [self._make_frozen_arm(model, trained[k], n_frozen + k) for k, model in enumerate(frozen_models)]
         self.arms += trained
-        self.bandit_returns = BanditReturns(bandit_horizon, self.gamma)
+        self.choice = HeldChoice(bandit_horizon, self.gamma)
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
         #: The bandit's probabilities over arms at every step (T, K) and the arm chosen (T,): Fig. 6/12's heat map.
@@ -437,7 +445,10 @@ class HierarchicalSAC(SAC):
                 self.dyna.real_step(t)  # lines 18-21
                 state = np.asarray(self._last_obs, dtype=np.float32)[0]
                 self.probabilities.append(self.bandit.probabilities(state))  # line 22
-                arm = self.bandit.select(state)  # line 23
+                arm = self.choice.arm
+                if arm is None:
+                    arm = self.bandit.select(state)  # line 23
+                    self.choice.hold(arm, state)
                 self.chosen_arms.append(arm)
                 self.select_arm(arm)
                 # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
@@ -449,8 +460,9 @@ class HierarchicalSAC(SAC):
                     break
                 index = (self.replay_buffer.pos - 1) % self.replay_buffer.buffer_size
                 reward, episode_end = float(self.replay_buffer.rewards[index, 0]), bool(self.replay_buffer.dones[index, 0])
-                for picked, context, value in self.bandit_returns.add(arm, state, reward, episode_end):
-                    self.bandit.update(picked, context, value)  # line 25
+                finished = self.choice.add(reward, episode_end)
+                if finished is not None:
+                    self.bandit.update(*finished)  # line 25
                 trained = self.trained_arm(arm)
                 if trained != arm:
                     self.select_arm(trained)

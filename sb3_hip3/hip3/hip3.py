@@ -163,10 +163,11 @@ class HiP3:
         its fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy, which trains whenever either acts):
         policy expansion (PEX; Zhang et al., 2023), not in the paper. The bandit can keep a pool policy where its
         copy has not caught up yet. ``False`` (Alg. 1): K arms, all fine-tuned.
-    :param bandit_horizon: H >= 1: the bandit's reward for a pick is the discounted sum of the H real rewards from its
-        step on, cut at the episode's end (:class:`~sb3_hip3.hip3.finetune.BanditReturns`); 1 (Alg. 1 line 25): the
-        step's own reward, which on a terminating task rates a policy that speeds up before it falls above one that
-        stays up. Not in the paper.
+    :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
+        acts for those steps and is rewarded with their discounted return
+        (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
+        choice per step, rewarded with the step's own reward, which on a terminating task rates a policy that speeds
+        up before it falls above one that stays up. Not in the paper.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -785,22 +786,28 @@ class HiP3:
 
     # ================================================================== acting
 
-    def _hierarchical_actions(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
-        """Each state's action from the policy the bandit rates highest there (argmax of its probabilities)."""
+    def _bandit_arms(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
+        """The arm the bandit rates highest in each state (argmax of its probabilities), shape (n,)."""
         assert self.bandit is not None
-        observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
         probabilities = np.atleast_2d(self.bandit.probabilities(observations))
         if deterministic:
             # Ties (all arms, before any bandit update) go to the best-ranked top-K policy, arm 0.
-            arms = probabilities.argmax(axis=1)
-        else:
-            # Random tie-breaking, as the bandit's own select().
-            arms = (probabilities + 1e-12 * self._tie_breaker.random(probabilities.shape)).argmax(axis=1)
+            return probabilities.argmax(axis=1)
+        # Random tie-breaking, as the bandit's own select().
+        return (probabilities + 1e-12 * self._tie_breaker.random(probabilities.shape)).argmax(axis=1)
+
+    def _arm_actions(self, observations: np.ndarray, arms: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Each state's action from its arm's policy: observations (n, obs_dim), arms (n,) to actions (n, act_dim)."""
         actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
         for arm in np.unique(arms).tolist():
             rows = arms == arm
             actions[rows] = self.arm_models[arm].predict(observations[rows], deterministic=deterministic)[0]
         return actions
+
+    def _hierarchical_actions(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Each state's action from the policy the bandit rates highest there (the model rollouts' actor)."""
+        observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
+        return self._arm_actions(observations, self._bandit_arms(observations, deterministic), deterministic)
 
     def predict(
         self,
@@ -812,8 +819,13 @@ class HiP3:
         """
         Act hierarchically: the bandit picks a policy per state, the policy picks the action (SB3's signature).
 
+        With ``bandit_horizon`` H > 1 the bandit's choice is held for H calls, as in fine-tuning: ``state`` is then
+        (arm, calls left) per env, each shape (n,), to pass back as SB3's ``evaluate_policy`` does with a recurrent
+        policy's; a new choice is made where ``episode_start`` is set or the choice has run out, and everywhere
+        when ``state`` is None.
+
         :param observation: (obs_dim,) or (n, obs_dim).
-        :return: actions (action_dim,) or (n, action_dim), and ``None`` (no recurrent state).
+        :return: actions (action_dim,) or (n, action_dim), and the state (None when H = 1).
         """
         if self.bandit is None or not self.arm_models:
             raise RuntimeError("predict() needs the online policies: call finetune() (or HiP3.load) first")
@@ -824,8 +836,22 @@ class HiP3:
                 f"{', '.join(map(str, self.observation_space.shape))}) for {self.env_id}, got {observation.shape}"
             )
         single = observation.ndim == len(self.observation_space.shape)
-        actions = self._hierarchical_actions(observation, deterministic)
-        return (actions[0] if single else actions), None
+        observations = np.asarray(observation, dtype=np.float32).reshape(-1, *self.observation_space.shape)
+        if self.bandit_horizon == 1:
+            actions, next_state = self._hierarchical_actions(observations, deterministic), None
+        else:
+            n = len(observations)
+            arms, left = (np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)) if state is None else state
+            arms, left = arms.copy(), left.copy()
+            choose = left <= 0
+            if episode_start is not None:
+                choose |= np.asarray(episode_start, dtype=bool).reshape(n)
+            if choose.any():
+                arms[choose] = self._bandit_arms(observations[choose], deterministic)
+                left[choose] = self.bandit_horizon
+            actions = self._arm_actions(observations, arms, deterministic)
+            next_state = (arms, left - 1)
+        return (actions[0] if single else actions), next_state
 
     # ================================================================== persistence
 
