@@ -39,6 +39,8 @@ can do that, and the variants take them apart:
   trained, beside its fine-tuned copy (PEX's policy expansion); the copy trains whenever either acts.
 - ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit chooses every h real steps (and at each episode's start),
   its choice acts for those steps and is rewarded with their discounted return (1: a choice per step, Alg. 1).
+- ``warm``: HiP3's ``warm_start_bandit``: the bandit's first observations are the top-K selection's real rollouts,
+  cut into the choices it would hold, credited to each policy's arm (and kept copy).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
@@ -204,12 +206,12 @@ def _snapshot_adam(hip3: HiP3) -> Hook:
     original = hip3._select_online_policies
 
     def select(venv: Any) -> Any:
-        models, steps, transitions = original(venv)
+        models, steps, transitions, rollouts = original(venv)
         hip3.pool_models_at_switch = [
             {name: copy.deepcopy(getattr(model.policy, name).optimizer.state_dict()) for name in ("actor", "critic")}
             for model in models
         ]
-        return models, steps, transitions
+        return models, steps, transitions, rollouts
 
     hip3._select_online_policies = select  # type: ignore[method-assign]
     return _keep_adam(hip3)
@@ -313,6 +315,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         "tradeoff": setting("online_objective", "tradeoff"),
         "keep_adam": _snapshot_adam,
         "keep_pool": setting("keep_pool_policies", True),
+        "warm": setting("warm_start_bandit", True),
     }
     if name not in variants:
         raise ValueError(

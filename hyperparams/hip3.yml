@@ -41,6 +41,9 @@ paper: &paper
   # Not in the paper: the bandit chooses every this many real steps (and at each episode's start), its choice acts
   # for those steps and is rewarded with their discounted return; 1: a choice per step (Alg. 1 lines 23, 25).
   bandit_horizon: 1
+  # Not in the paper: the bandit's first observations are the top-K selection's real rollouts (topk_method 'online'),
+  # cut into the choices it would hold; false: a fresh bandit (Alg. 1 line 16).
+  warm_start_bandit: false
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0

@@ -26,6 +26,7 @@ paper: &paper
   anchor_steps: null
   keep_pool_policies: false       # hip3.yml's
   bandit_horizon: 1               # hip3.yml's
+  warm_start_bandit: false        # hip3.yml's
   bc_steps: 0                     # hip3.yml's
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   model_fit_kwargs: "dict(max_epochs=None)"

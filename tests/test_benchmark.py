@@ -9,6 +9,7 @@ import pytest
 from sb3_hip3.benchmark import (
     ABLATIONS,
     METHOD_REVISIONS,
+    ONLINE_REVISIONS,
     RUN_COLUMNS,
     Job,
     Layout,
@@ -334,7 +335,7 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     assert default_variant("psi", "Hopper-v4", "paper") == "psi=-0.999"
     assert (
         "## Where hip3[with pool] wins and where it loses" in report
-        and f"Code revisions: hip3 {METHOD_REVISIONS['hip3']}." in report
+        and f"Code revisions: hip3 {METHOD_REVISIONS['hip3']} (online {ONLINE_REVISIONS['hip3']})." in report
     )
     standing = "\n".join(hip3_standing(summary_table(runs)))
     # sac has one seed: no spread to weigh the margin against, so the verdict is not called clear.

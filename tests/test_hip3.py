@@ -27,6 +27,7 @@ from sb3_hip3.hip3.finetune import (
     HeldChoice,
     HierarchicalSAC,
     UncertaintyBrake,
+    held_choice_returns,
 )
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
@@ -285,8 +286,10 @@ def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
     hip3.learn_offline(hopper_dataset)
     assert all("fqe" in entry.info for entry in hip3.pool)
     CountingWrapper.steps = 0
-    chosen, steps, transitions = hip3._select_online_policies(hip3._online_vec_env(CountingWrapper(gym.make("Hopper-v4"))))
-    assert steps == 0 and CountingWrapper.steps == 0 and transitions == []
+    chosen, steps, transitions, rollouts = hip3._select_online_policies(
+        hip3._online_vec_env(CountingWrapper(gym.make("Hopper-v4")))
+    )
+    assert steps == 0 and CountingWrapper.steps == 0 and transitions == [] and rollouts == [[]] * len(chosen)
     best = max(hip3.pool, key=lambda entry: entry.info["fqe"])
     observations = hopper_dataset.observations[:5]
     np.testing.assert_array_equal(
@@ -302,7 +305,7 @@ def test_online_top_k_is_ordered_best_first_by_its_rollouts(offline_hip3, monkey
     scores = iter([1.0, 3.0, 2.0, 0.0])
     monkeypatch.setattr(offline_hip3, "_short_rollouts", lambda model, venv: (next(scores), []))
     monkeypatch.setattr(offline_hip3, "n_online_policies", 3)
-    chosen, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
+    chosen, _, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
     observations = as_offline_dataset(hopper_random_transitions(20, seed=1)).observations
     expected = [offline_hip3.pool[i].load_model("cpu") for i in (1, 2, 0)]
     for model, reference in zip(chosen, expected, strict=True):
@@ -864,3 +867,54 @@ def test_the_online_learner_builds_no_policy_of_its_own():
     assert learner.policy is arms[0].policy and learner.policy_class is type(arms[0].policy)
     learner.select_arm(1)
     assert learner.policy is arms[1].policy and learner.critic_target is arms[1].policy.critic_target
+
+
+def test_held_choice_returns_cut_one_trajectory_into_the_choices_a_bandit_would_hold():
+    observations = [np.full(2, float(t)) for t in range(7)]
+    rewards, dones = [1.0] * 7, [False] * 4 + [True] + [False] * 2
+    finished = held_choice_returns(observations, rewards, dones, horizon=3, gamma=0.5)
+    # Steps 0-2 (1.75), 3-4 cut by the episode's end (1.5), 5-6 open when the trajectory stops: dropped.
+    assert [(float(context[0]), value) for context, value in finished] == [(0.0, 1.75), (3.0, 1.5)]
+
+
+def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollout(offline_hip3, monkeypatch, tmp_path):
+    n_trained, horizon = TINY_HIP3["n_online_policies"], 5
+    updates, started = [], []
+    update = LinUCB.update
+
+    def record(self, arm, context, reward):
+        updates.append((bool(started), arm, reward))
+        update(self, arm, context, reward)
+
+    class Start(BaseCallback):
+        def _on_training_start(self) -> None:
+            started.append(True)
+
+        def _on_step(self) -> bool:
+            return True
+
+    monkeypatch.setattr(LinUCB, "update", record)
+    for key, value in (("keep_pool_policies", True), ("bandit_horizon", horizon), ("warm_start_bandit", True)):
+        monkeypatch.setattr(offline_hip3, key, value)
+    rollouts = []
+    select = offline_hip3._select_online_policies
+
+    def select_and_keep(venv):
+        chosen = select(venv)
+        rollouts.extend(chosen[3])
+        return chosen
+
+    monkeypatch.setattr(offline_hip3, "_select_online_policies", select_and_keep)
+    offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=Start(), log_dir=str(tmp_path))
+    before = [(arm, reward) for learning, arm, reward in updates if not learning]
+    expected = []
+    for k, rollout in enumerate(rollouts):
+        observations = [obs[0] for obs, *_ in rollout]
+        rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
+        for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
+            expected += [(k, value), (n_trained + k, value)]
+    # Each policy's arm and its kept copy learn the same choices, before the first online step.
+    assert len(before) == len(expected) > 0
+    assert sorted(before) == pytest.approx(sorted(expected))
+    with pytest.raises(ValueError, match="warm_start_bandit"):
+        HiP3("Hopper-v4", warm_start_bandit=True, topk_method="pareto")

@@ -63,6 +63,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "anchor_steps": None,
     "keep_pool_policies": False,
     "bandit_horizon": 1,
+    "warm_start_bandit": False,
     "bc_steps": 0,
 }
 

@@ -271,6 +271,27 @@ class HeldChoice:
         return finished
 
 
+def held_choice_returns(
+    observations: Sequence[np.ndarray], rewards: Sequence[float], dones: Sequence[bool], horizon: int, gamma: float
+) -> list[tuple[np.ndarray, float]]:
+    """
+    One trajectory of a single policy cut into the choices a :class:`HeldChoice` of ``horizon`` steps would make
+    along it: (context, discounted return) per finished choice; a last one the trajectory stops inside is dropped.
+
+    :param observations: the states the steps were taken in, (obs_dim,) each.
+    :param rewards: the steps' rewards.
+    :param dones: whether each step ended the episode.
+    """
+    choice, finished = HeldChoice(horizon, gamma), []
+    for observation, reward, done in zip(observations, rewards, dones, strict=True):
+        if choice.arm is None:
+            choice.hold(0, observation)
+        result = choice.add(reward, done)
+        if result is not None:
+            finished.append((result[1], result[2]))
+    return finished
+
+
 @dataclass
 class Arm:
     """

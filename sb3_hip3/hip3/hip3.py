@@ -33,7 +33,7 @@ from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
-from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn
+from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn, held_choice_returns
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job, same_job
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
@@ -73,6 +73,7 @@ ONLINE_ARGUMENTS = frozenset(
         "anchor_steps",
         "keep_pool_policies",
         "bandit_horizon",
+        "warm_start_bandit",
         "eval_freq",
         "n_eval_episodes",
     )
@@ -88,6 +89,29 @@ def _is_auto_with_value(ent_coef: str) -> bool:
         return ent_coef.startswith("auto_") and float(ent_coef[len("auto_") :]) > 0
     except ValueError:
         return False
+
+
+def _check_online_departures(
+    anchor_coef: float,
+    anchor_steps: int | None,
+    behaviour_anchor: float,
+    uncertainty_brake: float,
+    conservative_coef: float,
+    bandit_horizon: int,
+) -> None:
+    """A clear error for each online setting outside its range (HiP3's arguments of the same names)."""
+    if not 0.0 <= anchor_coef <= 1.0:
+        raise ValueError(f"anchor_coef is a fraction of the way back to the pool policy, in [0, 1]: got {anchor_coef}")
+    if anchor_steps is not None and anchor_steps <= 0:
+        raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
+    if behaviour_anchor < 0:
+        raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
+    if uncertainty_brake < 0:
+        raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
+    if conservative_coef < 0:
+        raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
+    if bandit_horizon < 1:
+        raise ValueError(f"bandit_horizon counts real steps, >= 1: got {bandit_horizon}")
 
 
 class HiP3:
@@ -168,6 +192,11 @@ class HiP3:
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
         choice per step, rewarded with the step's own reward, which on a terminating task rates a policy that speeds
         up before it falls above one that stays up. Not in the paper.
+    :param warm_start_bandit: the bandit's first observations are the top-K selection's real rollouts (``topk_method
+        ="online"``), each cut into the choices the bandit would hold and credited to its policy's arm (and kept
+        copy): the bandit starts knowing what each policy earned, instead of rating an untried arm at 0 and the first
+        arm it tried at whatever that earned, which with returns as rewards no confidence bonus outweighs. ``False``
+        (Alg. 1 line 16): a fresh bandit. Not in the paper.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -227,6 +256,7 @@ class HiP3:
         anchor_steps: int | None = None,
         keep_pool_policies: bool = False,
         bandit_horizon: int = 1,
+        warm_start_bandit: bool = False,
         bc_steps: int = 0,
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
@@ -248,18 +278,11 @@ class HiP3:
         reference_vectors(n_reference_vectors, tau_a, tau_b)  # bad tau_a / tau_b fail here, not after the model fit
         if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
             raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
-        if not 0.0 <= anchor_coef <= 1.0:
-            raise ValueError(f"anchor_coef is a fraction of the way back to the pool policy, in [0, 1]: got {anchor_coef}")
-        if anchor_steps is not None and anchor_steps <= 0:
-            raise ValueError(f"anchor_steps must be positive (or None: a constant anchor), got {anchor_steps}")
-        if behaviour_anchor < 0:
-            raise ValueError(f"behaviour_anchor is a weight on the squared action distance, >= 0: got {behaviour_anchor}")
-        if uncertainty_brake < 0:
-            raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
-        if conservative_coef < 0:
-            raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
-        if bandit_horizon < 1:
-            raise ValueError(f"bandit_horizon counts real steps, >= 1: got {bandit_horizon}")
+        _check_online_departures(
+            anchor_coef, anchor_steps, behaviour_anchor, uncertainty_brake, conservative_coef, bandit_horizon
+        )
+        if warm_start_bandit and topk_method != "online":
+            raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
@@ -295,6 +318,7 @@ class HiP3:
         self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
         self.conservative_coef = conservative_coef
         self.keep_pool_policies, self.bandit_horizon = keep_pool_policies, bandit_horizon
+        self.warm_start_bandit = warm_start_bandit
         self.bc_steps = bc_steps
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -603,7 +627,7 @@ class HiP3:
         # The Dyna loop retrains the model on this task's data: each fine-tuning starts from the offline model.
         online_ensemble = copy_ensemble(self.ensemble)
 
-        self.arm_models, self.topk_steps, topk_transitions = self._select_online_policies(venv)  # line 15
+        self.arm_models, self.topk_steps, topk_transitions, topk_rollouts = self._select_online_policies(venv)  # line 15
         if self.keep_pool_policies:
             # Arm k: top-K policy k as the pool left it, arm K + k its fine-tuned copy (not in Alg. 1).
             self.arm_models = [self._copy_model(model) for model in self.arm_models] + self.arm_models
@@ -632,6 +656,8 @@ class HiP3:
         assert learner.replay_buffer is not None
         for obs, next_obs, action, reward, done, infos in topk_transitions:
             learner.replay_buffer.add(obs, next_obs, learner.policy.scale_action(action), reward, done, infos)
+        if self.warm_start_bandit:
+            self._warm_start_bandit(topk_rollouts)
         evaluation = EvaluationCallback(
             eval_env,
             self.env_id,
@@ -668,14 +694,16 @@ class HiP3:
             )
         return env
 
-    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int, list[Transition]]:
+    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int, list[Transition], list[list[Transition]]]:
         """
         Line 15: top ``n_online_policies`` of the pool.
 
-        :return: the models, the real steps the selection used and the real transitions it saw.
+        :return: the models, the real steps the selection used, the real transitions it saw, and each chosen model's
+            own (empty where the selection took no real step).
         """
         assert self.pool is not None
         k, steps, transitions = self.n_online_policies, 0, []
+        rollouts: list[list[Transition]] = []
         if self.topk_method == "pareto":
             chosen = self.pool.top_k(k).entries
         elif self.topk_method == "model":
@@ -689,18 +717,37 @@ class HiP3:
             order = np.argsort([-entry.info["fqe"] for entry in self.pool], kind="stable")[:k]
             chosen = [self.pool[int(i)] for i in order]
         else:
-            scores = []
+            scores, seen_by = [], []
             for entry in self.pool:
                 # Not entry.load_model: caching all pool models would keep every one of them in memory.
                 model = self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device)
                 score, seen = self._short_rollouts(model, venv)
                 scores.append(score)
+                seen_by.append(seen)
                 steps += len(seen)
                 transitions += seen
-            chosen = [self.pool[int(i)] for i in np.argsort(-np.asarray(scores), kind="stable")[:k]]
+            order = np.argsort(-np.asarray(scores), kind="stable")[:k]
+            chosen = [self.pool[int(i)] for i in order]
+            rollouts = [seen_by[int(i)] for i in order]
         # Fresh copies: fine-tuning must not change the pool's own snapshots.
         models = [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen]
-        return models, steps, transitions
+        return models, steps, transitions, rollouts or [[] for _ in models]
+
+    def _warm_start_bandit(self, rollouts: list[list[Transition]]) -> None:
+        """
+        The bandit's first observations: each top-K policy's selection rollout, cut into the choices the bandit would
+        hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to the policy's arm
+        and to its kept copy.
+        """
+        assert self.bandit is not None
+        n_kept = self.n_online_policies if self.keep_pool_policies else 0
+        for k, rollout in enumerate(rollouts):
+            observations = [obs[0] for obs, *_ in rollout]
+            rewards = [float(reward[0]) for _, _, _, reward, _, _ in rollout]
+            dones = [bool(done[0]) for _, _, _, _, done, _ in rollout]
+            for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
+                for arm in {k, n_kept + k}:
+                    self.bandit.update(arm, context, value)
 
     def _copy_model(self, model: SAC) -> SAC:
         """An independent copy of a pool model (through its SB3 zip)."""
