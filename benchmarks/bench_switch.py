@@ -13,6 +13,7 @@ can do that, and the variants take them apart:
 - ``k1``: one arm (the top-K's best), so the bandit has nothing to switch between and the arm gets every update.
 - ``alpha<x>``: every arm starts its online temperature at ``x`` (reward units) instead of its offline alpha.
 - ``bandit_lr1``: LinUCB's learning rate 1 instead of 0.1 (the bandit commits faster).
+- ``bandit=<name>``: another bandit of ``sb3_hip3.common.bandits`` (``ucb``, ``best``, ...) at its defaults.
 - ``critic_frozen``: every arm's critic (and target) kept at its offline weights: the actor climbs the offline Q_r.
 - ``actor_warmup<n>``: every arm's actor kept at its offline weights for the first n learner steps (critic trains).
 - ``pessimistic_actor_only``: the actor alone climbs ``Q_r + c Q_u`` of both frozen offline critics, c putting
@@ -255,6 +256,16 @@ def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
     return set_weight
 
 
+def _other_bandit(name: str) -> Callable[[HiP3], Hook]:
+    """HiP3's bandit replaced by ``name`` at its own defaults."""
+
+    def use_bandit(hip3: HiP3) -> Hook:
+        hip3.bandit_name, hip3.bandit_kwargs = name, {}
+        return None
+
+    return use_bandit
+
+
 #: Variants that set one HiP3 attribute from the number after their prefix: prefix -> (attribute, parser).
 NUMERIC_VARIANTS: dict[str, tuple[str, Callable[[str], Any]]] = {
     "alpha": ("ent_coef", lambda text: f"auto_{float(text):g}"),
@@ -288,18 +299,12 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     for prefix, (key, parse) in NUMERIC_VARIANTS.items():
         if name.startswith(prefix):
             return setting(key, parse(name[len(prefix) :]))
+    if name.startswith("bandit="):
+        return _other_bandit(name[len("bandit=") :])
     if name.startswith("critic_pretrain"):
         updates = int(name[len("critic_pretrain") :])
         return lambda hip3: _critic_pretrain(updates)
-    if name.startswith("anchor"):
-        coef, _, steps = name[len("anchor") :].partition("@")
-
-        def anchored(hip3: HiP3) -> Hook:
-            hip3.anchor_coef, hip3.anchor_steps = float(coef), int(steps) if steps else None
-            return None
-
-        return anchored
-    for prefix, key in (("bc", "behaviour_anchor"), ("conservative", "conservative_coef")):
+    for prefix, key in (("anchor", "anchor_coef"), ("bc", "behaviour_anchor"), ("conservative", "conservative_coef")):
         if name.startswith(prefix) and name[len(prefix) : len(prefix) + 1].isdigit():
             return _decaying(key, name[len(prefix) :])
     if name.startswith("actor_warmup"):
@@ -320,7 +325,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
     if name not in variants:
         raise ValueError(
             f"Unknown variant {name!r}: {sorted(variants)}, alpha<x>, lr<x>, real_ratio<x>, anchor<b>, actor_warmup<n>, "
-            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, conservative<c>, horizon<h>, <a>+<b>"
+            "critic_pretrain<n>, topk_horizon<h>, brake<c>, bc<beta>, conservative<c>, horizon<h>, bandit=<name>, <a>+<b>"
         )
     return variants[name]
 
