@@ -854,6 +854,16 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
         return all(torch.equal(p, q) for p, q in zip(a.policy.parameters(), b.policy.parameters()))
 
     assert any(same(frozen, entry.load_model(device="cpu")) for entry in offline_hip3.pool)
+    # Saved and loaded, the 2K arms act as before (the kept policies included).
+    offline_hip3.save(tmp_path / "hip3.zip")
+    loaded = HiP3.load(tmp_path / "hip3.zip", device="cpu")
+    observations = np.stack([gym.make("Hopper-v4").reset(seed=s)[0] for s in range(8)]).astype(np.float32)
+    assert len(loaded.arm_models) == 2 * n_trained
+    for arm in (n_trained - 1, 2 * n_trained - 1):
+        np.testing.assert_array_equal(
+            loaded.arm_models[arm].predict(observations, deterministic=True)[0],
+            offline_hip3.arm_models[arm].predict(observations, deterministic=True)[0],
+        )
     assert any(not torch.equal(a, b) for a, b in zip(trained.policy.actor.parameters(), frozen.policy.actor.parameters()))
 
 

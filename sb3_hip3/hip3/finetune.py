@@ -230,8 +230,8 @@ class HeldChoice:
     Why hold it: on a terminating task the step's own reward rates a policy that speeds up before it falls above one
     that stays up (Hopper: forward speed before a fall). A return after a per-step choice cannot repair that, since
     it is mostly the next steps' choices' doing: measured with frozen pool policies as arms, the bandit then kept them
-    on one seed of two (``benchmarks/results/switch/pool-arms``). Held for H steps, a choice is credited with what its
-    own arm did.
+    on one seed of three (``benchmarks/results/switch/pool-arms``). Held for H steps, a choice is credited with what
+    its own arm did.
 
     :param horizon: real steps per choice, >= 1.
     :param gamma: discount of the rewards within a choice, in (0, 1].
