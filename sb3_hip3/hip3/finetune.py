@@ -472,6 +472,8 @@ class HierarchicalSAC(SAC):
                     self.choice.hold(arm, state)
                 self.chosen_arms.append(arm)
                 self.select_arm(arm)
+                trained = self.trained_arm(arm)
+                self._decay_regularizers(trained, t)  # not in Alg. 1 (0 by default)
                 # Lines 24 and 26: the chosen arm acts for one real step and the transition is stored in D_E.
                 rollout = self.collect_rollouts(
                     self.env, callback=callback, train_freq=self.train_freq, replay_buffer=self.replay_buffer,
@@ -484,10 +486,8 @@ class HierarchicalSAC(SAC):
                 finished = self.choice.add(reward, episode_end)
                 if finished is not None:
                     self.bandit.update(*finished)  # line 25
-                trained = self.trained_arm(arm)
                 if trained != arm:
                     self.select_arm(trained)
-                self._decay_regularizers(trained, t)  # not in Alg. 1 (0 by default)
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
                 self.anchor(trained, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
                 self.arm_updates[trained] += self.gradient_steps
