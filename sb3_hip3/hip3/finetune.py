@@ -285,7 +285,7 @@ def held_choice_returns(
     choice, finished = HeldChoice(horizon, gamma), []
     for observation, reward, done in zip(observations, rewards, dones, strict=True):
         if choice.arm is None:
-            choice.hold(0, observation)
+            choice.hold(0, observation)  # one policy: the arm's index is not read
         result = choice.add(reward, done)
         if result is not None:
             finished.append((result[1], result[2]))
