@@ -40,6 +40,8 @@ can do that, and the variants take them apart:
   trained, beside its fine-tuned copy (PEX's policy expansion); the copy trains whenever either acts.
 - ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit chooses every h real steps (and at each episode's start),
   its choice acts for those steps and is rewarded with their discounted return (1: a choice per step, Alg. 1).
+- ``kept_deterministic``: with ``keep_pool``, a kept pool policy acts with its deterministic action (its noise buys
+  the copy nothing it does not explore itself), the copies sample as SAC's.
 - ``warm``: HiP3's ``warm_start_bandit``: the bandit's first observations are the top-K selection's real rollouts,
   cut into the choices it would hold, credited to each policy's arm (and kept copy).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
@@ -256,6 +258,28 @@ def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
     return set_weight
 
 
+def _kept_deterministic(hip3: HiP3) -> Hook:
+    """A kept pool policy (``keep_pool``) acts with its deterministic action; the fine-tuned copies sample as SAC's."""
+    patched = False
+
+    def hook(learner: Any) -> None:
+        nonlocal patched
+        if patched:
+            return
+        patched = True
+        sample = learner._sample_action
+
+        def sample_action(*args: Any, **kwargs: Any) -> Any:
+            if learner.arms[learner.active_arm].copy_of is None:
+                return sample(*args, **kwargs)
+            action, _ = learner.predict(learner._last_obs, deterministic=True)
+            return action, learner.policy.scale_action(action)
+
+        learner._sample_action = sample_action
+
+    return hook
+
+
 def _other_bandit(name: str) -> Callable[[HiP3], Hook]:
     """HiP3's bandit replaced by ``name`` at its own defaults."""
 
@@ -321,6 +345,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         "keep_adam": _snapshot_adam,
         "keep_pool": setting("keep_pool_policies", True),
         "warm": setting("warm_start_bandit", True),
+        "kept_deterministic": _kept_deterministic,
     }
     if name not in variants:
         raise ValueError(
