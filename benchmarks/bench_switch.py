@@ -190,19 +190,28 @@ def _pessimistic_actor_only(hip3: HiP3) -> Hook:
     return hook
 
 
-def _keep_adam(hip3: HiP3) -> Hook:
-    """Arms keep their offline Adam moments (HierarchicalSAC clears them): the moments are restored at the first step."""
-    saved = None
+def _once(setup: Callable[[Any], None]) -> Hook:
+    """A hook that runs ``setup(learner)`` at its first call only (before the first step)."""
+    done = False
 
     def hook(learner: Any) -> None:
-        nonlocal saved
-        if saved is None:
-            saved = True
-            for arm, model in zip(learner.arms, hip3.pool_models_at_switch):
-                for name in ("actor", "critic"):
-                    getattr(arm.policy, name).optimizer.load_state_dict(model[name])
+        nonlocal done
+        if not done:
+            done = True
+            setup(learner)
 
     return hook
+
+
+def _keep_adam(hip3: HiP3) -> Hook:
+    """Arms keep their offline Adam moments (HierarchicalSAC clears them): the moments are restored at the first step."""
+
+    def restore(learner: Any) -> None:
+        for arm, model in zip(learner.arms, hip3.pool_models_at_switch):
+            for name in ("actor", "critic"):
+                getattr(arm.policy, name).optimizer.load_state_dict(model[name])
+
+    return _once(restore)
 
 
 def _snapshot_adam(hip3: HiP3) -> Hook:
@@ -221,17 +230,14 @@ def _snapshot_adam(hip3: HiP3) -> Hook:
 
 
 def _critic_pretrain(updates: int) -> Hook:
-    """Every arm's critic trained ``updates`` SAC steps on real batches before the first step, actor and alpha held."""
-    done = False
+    """Every trained arm's critic takes ``updates`` SAC steps on real batches before the first step, actor and alpha held."""
 
-    def hook(learner: Any) -> None:
-        nonlocal done
-        if done:
-            return
-        done = True
+    def pretrain(learner: Any) -> None:
         buffer, active = learner.replay_buffer, learner.active_arm
         real_ratio, buffer.real_ratio = buffer.real_ratio, 1.0
         for k, arm in enumerate(learner.arms):
+            if arm.copy_of is not None:  # a kept pool policy (keep_pool) never trains
+                continue
             learner.select_arm(k)
             held = (arm.policy.actor.optimizer, arm.ent_coef_optimizer)
             for optimizer in held:
@@ -243,7 +249,7 @@ def _critic_pretrain(updates: int) -> Hook:
         buffer.real_ratio = real_ratio
         learner.select_arm(active)
 
-    return hook
+    return _once(pretrain)
 
 
 def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
@@ -260,13 +266,8 @@ def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
 
 def _kept_deterministic(hip3: HiP3) -> Hook:
     """A kept pool policy (``keep_pool``) acts with its deterministic action; the fine-tuned copies sample as SAC's."""
-    patched = False
 
-    def hook(learner: Any) -> None:
-        nonlocal patched
-        if patched:
-            return
-        patched = True
+    def patch(learner: Any) -> None:
         sample = learner._sample_action
 
         def sample_action(*args: Any, **kwargs: Any) -> Any:
@@ -277,7 +278,7 @@ def _kept_deterministic(hip3: HiP3) -> Hook:
 
         learner._sample_action = sample_action
 
-    return hook
+    return _once(patch)
 
 
 def _other_bandit(name: str) -> Callable[[HiP3], Hook]:
