@@ -37,13 +37,12 @@ can do that, and the variants take them apart:
   (importance-weighted) and raising ``Q`` at the batch's own actions: whether the actor's run to the action corners
   is the critic extrapolating to actions no batch holds.
 - ``keep_pool``: HiP3's ``keep_pool_policies``: each top-K policy also a bandit arm as the pool left it, never
-  trained, beside its fine-tuned copy (PEX's policy expansion); the copy trains whenever either acts.
+  trained and acting deterministically, beside its fine-tuned copy (PEX's policy expansion); the copy trains
+  whenever either acts; a pair test per policy chooses between them.
 - ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit chooses every h real steps (and at each episode's start),
   its choice acts for those steps and is rewarded with their discounted return (1: a choice per step, Alg. 1).
-- ``kept_deterministic``: with ``keep_pool``, a kept pool policy acts with its deterministic action (its noise buys
-  the copy nothing it does not explore itself), the copies sample as SAC's.
 - ``warm``: HiP3's ``warm_start_bandit``: the bandit's first observations are the top-K selection's real rollouts,
-  cut into the choices it would hold, credited to each policy's arm (and kept copy).
+  cut into the choices it would hold, credited to each policy's arm (the kept one with ``keep_pool``).
 - ``<a>+<b>``: both variants at once (their hooks run in order).
 
 Columns: ``policy`` is ``bandit`` or ``arm<k>``; ``alpha`` the arm's temperature at that step (the bandit row: mean);
@@ -264,23 +263,6 @@ def _decaying(key: str, text: str) -> Callable[[HiP3], Hook]:
     return set_weight
 
 
-def _kept_deterministic(hip3: HiP3) -> Hook:
-    """A kept pool policy (``keep_pool``) acts with its deterministic action; the fine-tuned copies sample as SAC's."""
-
-    def patch(learner: Any) -> None:
-        sample = learner._sample_action
-
-        def sample_action(*args: Any, **kwargs: Any) -> Any:
-            if learner.arms[learner.active_arm].copy_of is None:
-                return sample(*args, **kwargs)
-            action, _ = learner.predict(learner._last_obs, deterministic=True)
-            return action, learner.policy.scale_action(action)
-
-        learner._sample_action = sample_action
-
-    return _once(patch)
-
-
 def _other_bandit(name: str) -> Callable[[HiP3], Hook]:
     """HiP3's bandit replaced by ``name`` at its own defaults."""
 
@@ -346,7 +328,6 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         "keep_adam": _snapshot_adam,
         "keep_pool": setting("keep_pool_policies", True),
         "warm": setting("warm_start_bandit", True),
-        "kept_deterministic": _kept_deterministic,
     }
     if name not in variants:
         raise ValueError(

@@ -1,7 +1,17 @@
 import numpy as np
 import pytest
 
-from sb3_hip3.common.bandits import BANDITS, UCB, BaseBandit, BestPolicy, ExpWeight, LinUCB, UCBTuned, make_bandit
+from sb3_hip3.common.bandits import (
+    BANDITS,
+    UCB,
+    BaseBandit,
+    BestPolicy,
+    ExpWeight,
+    LinUCB,
+    PolicyExpansionBandit,
+    UCBTuned,
+    make_bandit,
+)
 
 N_ARMS, CONTEXT_DIM = 3, 5
 
@@ -256,3 +266,75 @@ def test_make_bandit():
 def test_linucb_constructor_validation(kwargs):
     with pytest.raises(ValueError):
         LinUCB(**{"n_arms": N_ARMS, "context_dim": CONTEXT_DIM, **kwargs})
+
+
+def _expansion(n_policies=2, context_dim=3, **kwargs):
+    return PolicyExpansionBandit(LinUCB(n_policies, context_dim, seed=0), seed=0, **kwargs)
+
+
+def test_policy_expansion_tries_the_kept_policy_then_its_copy_then_follows_the_better():
+    bandit, context = _expansion(n_policies=2), np.zeros(3)
+    bandit.policy_bandit.select = lambda context: 1
+    # Arm k is policy k as kept, arm K + k its copy: the untried kept side first, then the untried copy.
+    assert bandit.select(context) == 1
+    bandit.update(1, context, 10.0)
+    assert bandit.select(context) == 3
+    for reward in (11.0, 12.0, 13.0):
+        bandit.update(3, context, reward)
+    bandit.update(1, context, 9.0)
+    # Both tried: the copy's higher mean wins; every update of either side taught the policy bandit about policy 1.
+    assert bandit.select(context) == 3
+    assert np.count_nonzero(bandit.policy_bandit.b[1]) > 0 and not bandit.policy_bandit.b[0].any()
+
+
+def test_policy_expansion_forgets_returns_older_than_its_window():
+    bandit, context = _expansion(n_policies=1, window=3, c=0.0), np.zeros(3)
+    for _ in range(5):
+        bandit.update(0, context, 10.0)
+        bandit.update(1, context, 2.0)
+    assert bandit.select(context) == 0
+    # The copy improves: within a window of new returns, the old ones no longer hold it back.
+    for _ in range(3):
+        bandit.update(1, context, 12.0)
+    assert bandit.select(context) == 1
+
+
+def test_policy_expansion_pair_test_is_scale_free():
+    choices = []
+    for scale in (1.0, 1000.0):
+        bandit, context = _expansion(n_policies=1, window=4), np.zeros(3)
+        rng, made = np.random.default_rng(0), []
+        for _ in range(40):
+            arm = bandit.select(context)
+            made.append(arm)
+            bandit.update(arm, context, scale * (rng.normal() + (0.5 if arm == 1 else 0.0)))
+        choices.append(made)
+    assert choices[0] == choices[1] and len(set(choices[0])) == 2
+
+
+def test_policy_expansion_probabilities_split_each_policys_probability_between_its_sides():
+    bandit = _expansion(n_policies=3)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        bandit.update(int(rng.integers(6)), rng.normal(size=3), float(rng.normal()))
+    contexts = rng.normal(size=(5, 3))
+    probabilities = bandit.probabilities(contexts)
+    assert probabilities.shape == (5, 6)
+    np.testing.assert_allclose(probabilities[:, :3] + probabilities[:, 3:], bandit.policy_bandit.probabilities(contexts))
+    np.testing.assert_allclose(probabilities.sum(axis=1), 1.0)
+
+
+def test_policy_expansion_state_dict_round_trip_gives_identical_futures():
+    bandit, rng = _expansion(n_policies=2), np.random.default_rng(2)
+    for _ in range(20):
+        bandit.update(int(rng.integers(4)), rng.normal(size=3), float(rng.normal()))
+    restored = _expansion(n_policies=2)
+    restored.load_state_dict(bandit.state_dict())
+    contexts = rng.normal(size=(10, 3))
+    assert [bandit.select(c) for c in contexts] == [restored.select(c) for c in contexts]
+    state = bandit.state_dict()
+    del state["policy_bandit"]
+    with pytest.raises(ValueError, match="policy_bandit"):
+        restored.load_state_dict(state)
+    with pytest.raises(ValueError, match="window"):
+        _expansion(window=0)

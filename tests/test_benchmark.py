@@ -209,6 +209,12 @@ def test_a_method_hash_follows_only_the_keys_it_reads(monkeypatch):
     pool_hash = settings_hash(offline_hip3, "smoke")
     monkeypatch.setitem(benchmark.ONLINE_REVISIONS, "hip3", benchmark.ONLINE_REVISIONS["hip3"] + 1)
     assert settings_hash(jobs["hip3"], "smoke") != before["hip3"] and settings_hash(offline_hip3, "smoke") == pool_hash
+    # A setting's revision reruns the jobs that set it away from neutral, and no other.
+    kept = Job("online", "hip3", "Hopper-v4", "random", 0, "same", "kept", (("keep_pool_policies", True),))
+    kept_hash, default_hash = settings_hash(kept, "smoke"), settings_hash(jobs["hip3"], "smoke")
+    revision = benchmark.SETTING_REVISIONS["keep_pool_policies"]
+    monkeypatch.setitem(benchmark.SETTING_REVISIONS, "keep_pool_policies", revision + 1)
+    assert settings_hash(kept, "smoke") != kept_hash and settings_hash(jobs["hip3"], "smoke") == default_hash
     # The offline MOPO job reads no online key; a job reading a key outside its method's fails loudly.
     offline = method_settings(Job("offline", "mopo_mbpo", "Hopper-v4", "random", 0), "smoke")
     assert "n_reference_vectors" in offline and "gradient_steps" not in offline and "n_timesteps" not in offline

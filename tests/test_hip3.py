@@ -15,7 +15,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from sb3_hip3.common.bandits import LinUCB, make_bandit
+from sb3_hip3.common.bandits import LinUCB, PolicyExpansionBandit, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
@@ -835,12 +835,10 @@ def test_a_bandit_horizon_holds_each_choice_and_credits_it_with_its_return(offli
 def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offline_hip3, monkeypatch, tmp_path):
     n_trained = TINY_HIP3["n_online_policies"]
     # The bandit always picks arm K - 1: the last top-K policy as the pool left it.
-    monkeypatch.setattr(LinUCB, "select", lambda self, context: n_trained - 1)
-    offline_hip3.keep_pool_policies = True
-    try:
-        offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
-    finally:
-        offline_hip3.keep_pool_policies = False
+    monkeypatch.setattr(PolicyExpansionBandit, "select", lambda self, context: n_trained - 1)
+    monkeypatch.setattr(offline_hip3, "keep_pool_policies", True)
+    monkeypatch.setitem(offline_hip3.config, "keep_pool_policies", True)
+    offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
     learner_steps = 300 - offline_hip3.topk_steps
     assert len(offline_hip3.arm_models) == 2 * n_trained and offline_hip3.bandit.n_arms == 2 * n_trained
     # Every step the frozen arm acted, its fine-tuned copy (arm 2K - 1) was trained; nothing else was.
@@ -858,7 +856,8 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
     offline_hip3.save(tmp_path / "hip3.zip")
     loaded = HiP3.load(tmp_path / "hip3.zip", device="cpu")
     observations = np.stack([gym.make("Hopper-v4").reset(seed=s)[0] for s in range(8)]).astype(np.float32)
-    assert len(loaded.arm_models) == 2 * n_trained
+    assert len(loaded.arm_models) == 2 * n_trained and isinstance(loaded.bandit, PolicyExpansionBandit)
+    np.testing.assert_array_equal(loaded.bandit.probabilities(observations), offline_hip3.bandit.probabilities(observations))
     for arm in (n_trained - 1, 2 * n_trained - 1):
         np.testing.assert_array_equal(
             loaded.arm_models[arm].predict(observations, deterministic=True)[0],
@@ -879,6 +878,23 @@ def test_the_online_learner_builds_no_policy_of_its_own():
     assert learner.policy is arms[1].policy and learner.critic_target is arms[1].policy.critic_target
 
 
+def test_a_kept_pool_policy_acts_deterministically_and_its_copy_explores():
+    frozen = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16]}, seed=0)
+    trained = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16]}, seed=0)
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    learner = HierarchicalSAC([trained], env, make_bandit("linucb", 2, 3), dyna=None, frozen_models=[frozen], buffer_size=100)
+    learner._last_obs = env.reset()
+    mean_action = frozen.predict(learner._last_obs, deterministic=True)[0]
+    learner.select_arm(0)
+    for _ in range(3):
+        action, buffer_action = learner._sample_action(learning_starts=0)
+        np.testing.assert_array_equal(action, mean_action)
+        np.testing.assert_allclose(buffer_action, frozen.policy.scale_action(mean_action))
+    # The same weights as the copy: only how the arm acts differs.
+    learner.select_arm(1)
+    assert not np.allclose(learner._sample_action(learning_starts=0)[0], mean_action)
+
+
 def test_held_choice_returns_cut_one_trajectory_into_the_choices_a_bandit_would_hold():
     observations = [np.full(2, float(t)) for t in range(7)]
     rewards, dones = [1.0] * 7, [False] * 4 + [True] + [False] * 2
@@ -888,7 +904,7 @@ def test_held_choice_returns_cut_one_trajectory_into_the_choices_a_bandit_would_
 
 
 def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollout(offline_hip3, monkeypatch, tmp_path):
-    n_trained, horizon = TINY_HIP3["n_online_policies"], 5
+    horizon = 5
     updates, started = [], []
     update = LinUCB.update
 
@@ -922,8 +938,8 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
         observations = [obs[0] for obs, *_ in rollout]
         rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
         for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
-            expected += [(k, value), (n_trained + k, value)]
-    # Each policy's arm and its kept copy learn the same choices, before the first online step.
+            expected.append((k, value))
+    # Each policy learns its own choices once, before the first online step (the pair test: on its kept side).
     assert len(before) == len(expected) > 0
     assert sorted(before) == pytest.approx(sorted(expected))
     with pytest.raises(ValueError, match="warm_start_bandit"):

@@ -7,7 +7,8 @@ Jobs are (method, dataset, task, seed). Offline artifacts (datasets, ensembles, 
 per (dataset, seed) and shared by every method and task that uses them. Every finished job leaves ``done.json`` with a
 hash of the settings it ran with and is never rerun while they stay the same; an interrupted benchmark started again
 goes on with what is missing, and a job whose settings changed (an edit of a YAML key it reads, its method's
-:data:`METHOD_REVISIONS`, or for its online jobs alone :data:`ONLINE_REVISIONS`) runs again instead of mixing old and
+:data:`METHOD_REVISIONS`, for its online jobs alone :data:`ONLINE_REVISIONS`, for the jobs that set an opt-in
+setting :data:`SETTING_REVISIONS`) runs again instead of mixing old and
 new numbers. Results go to ``<out>/<preset>/``: ``runs.csv`` (one row per evaluation), ``REPORT.md`` (mean +- std of
 the final normalized score per cell, the best per row in bold, the budgets next to Table 6's) and one learning-curve
 PNG per cell.
@@ -58,6 +59,7 @@ from sb3_hip3.benchmark.settings import (
     NEUTRAL_SETTINGS,
     ONLINE_ONLY_KEYS,
     ONLINE_REVISIONS,
+    SETTING_REVISIONS,
     budget,
     job_settings,
     method_settings,
@@ -70,10 +72,10 @@ from sb3_hip3.benchmark.store import Layout, finished_results, finished_twin, ha
 __all__ = [
     "ABLATIONS", "DATASET_FREE_METHODS", "DEFAULT_METHODS", "FAMILY_ENV_IDS", "METHODS", "METHOD_REVISIONS",
     "METHOD_SETTINGS", "NEUTRAL_SETTINGS", "ONLINE_ONLY_KEYS", "ONLINE_REVISIONS", "PEER_METHODS", "POOL_EPISODES",
-    "RUN_COLUMNS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout", "ablation_variants",
-    "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch", "default_variant",
-    "execute", "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done", "job_settings",
-    "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites", "preset_settings",
-    "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table", "switch_summary",
-    "write_report",
+    "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout",
+    "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch",
+    "default_variant", "execute", "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done",
+    "job_settings", "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites",
+    "preset_settings", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table",
+    "switch_summary", "write_report",
 ]  # fmt: skip

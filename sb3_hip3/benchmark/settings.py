@@ -67,6 +67,11 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "bc_steps": 0,
 }
 
+#: Raised when a change alters what an opt-in setting computes away from its neutral value: the jobs that set it
+#: rerun, those that leave it neutral keep their results. keep_pool_policies 1: kept policies act deterministically,
+#: chosen by :class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`'s pair test, warm-started alone.
+SETTING_REVISIONS: dict[str, int] = {"keep_pool_policies": 1}
+
 
 def job_settings(job: Job, preset: str) -> dict[str, Any]:
     """
@@ -95,7 +100,11 @@ def job_settings(job: Job, preset: str) -> dict[str, Any]:
     revision = METHOD_REVISIONS[job.method]
     if job.kind == "online" and ONLINE_REVISIONS.get(job.method, 0):
         extra["online_revision"] = ONLINE_REVISIONS[job.method]
-    return {"revision": revision, "job": asdict(job), "settings": method_settings(job, preset), **extra}
+    settings = method_settings(job, preset)
+    revised = {key: SETTING_REVISIONS[key] for key in sorted(SETTING_REVISIONS) if key in settings}
+    if revised:
+        extra["setting_revisions"] = revised
+    return {"revision": revision, "job": asdict(job), "settings": settings, **extra}
 
 
 def method_settings(job: Job, preset: str) -> dict[str, Any]:

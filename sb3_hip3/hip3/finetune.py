@@ -17,6 +17,7 @@ from typing import Any, cast
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq
 from stable_baselines3.common.utils import get_parameters_by_name
@@ -359,7 +360,8 @@ class HierarchicalSAC(SAC):
         ``len(frozen_models) + k``, its fine-tuned copy (so ``frozen_models[k]`` is ``arm_models[k]`` at the switch).
         Policy expansion (PEX; Zhang et al., 2023): the pool policy stays available while its copy learns, and the
         bandit decides per state which acts; first, so that the bandit's ties (before it has learned anything) go to
-        the pool's best policy as it is. Empty (default, Alg. 1): every arm trains.
+        the pool's best policy as it is. A kept policy acts with its deterministic action. Empty (default, Alg. 1):
+        every arm trains.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), the arm it
         chose acts for those steps and its reward is their discounted return (:class:`HeldChoice`); 1 (default, Alg. 1
         lines 23 and 25): a choice per step, rewarded with the step's reward.
@@ -564,6 +566,15 @@ class HierarchicalSAC(SAC):
         """A pool policy that acts and never trains; its temperature is its copy's (read by nothing while it acts)."""
         policy = model.policy.to(self.device).requires_grad_(False)
         return Arm(policy, twin.log_ent_coef, twin.ent_coef_optimizer, copy_of=twin_index)
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """SAC's action for the acting arm; a kept pool policy acts with its deterministic action, as the pool scored it."""
+        if self.arms[self.active_arm].copy_of is None:
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        action, _ = self.predict(self._last_obs, deterministic=True)  # type: ignore[arg-type]
+        return action, self.policy.scale_action(action)
 
     def trained_arm(self, arm: int) -> int:
         """The arm line 27 trains after arm ``arm`` acted: itself, or a frozen pool policy's fine-tuned copy."""

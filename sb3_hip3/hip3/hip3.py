@@ -25,7 +25,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
-from sb3_hip3.common.bandits import BaseBandit, make_bandit
+from sb3_hip3.common.bandits import BaseBandit, PolicyExpansionBandit, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, write_text_atomically
@@ -185,18 +185,22 @@ class HiP3:
         the switch; ``None``: constant.
     :param keep_pool_policies: every top-K policy also joins the bandit as it was at the switch, never trained, next to
         its fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy, which trains whenever either acts):
-        policy expansion (PEX; Zhang et al., 2023), not in the paper. The bandit can keep a pool policy where its
-        copy has not caught up yet. ``False`` (Alg. 1): K arms, all fine-tuned.
+        policy expansion (PEX; Zhang et al., 2023), not in the paper. A kept policy acts with its deterministic action,
+        as the pool scored it (its exploration noise halved a Hopper policy's return and buys the copy nothing it
+        does not explore itself); ``bandit`` chooses the policy and a pair test the side
+        (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`), so the bandit keeps a pool policy until its
+        copy has caught up. ``False`` (Alg. 1): K arms, all fine-tuned.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
         acts for those steps and is rewarded with their discounted return
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
         choice per step, rewarded with the step's own reward, which on a terminating task rates a policy that speeds
         up before it falls above one that stays up. Not in the paper.
     :param warm_start_bandit: the bandit's first observations are the top-K selection's real rollouts (``topk_method
-        ="online"``), each cut into the choices the bandit would hold and credited to its policy's arm (and kept
-        copy): the bandit starts knowing what each policy earned, instead of rating an untried arm at 0 and the first
-        arm it tried at whatever that earned, which with returns as rewards no confidence bonus outweighs. ``False``
-        (Alg. 1 line 16): a fresh bandit. Not in the paper.
+        ="online"``), each cut into the choices the bandit would hold and credited to its policy's arm (the kept one
+        with ``keep_pool_policies``, whose deterministic actions they are): the bandit starts knowing what each policy
+        earned, instead of rating an untried arm at 0 and the first arm it tried at whatever that earned, which with
+        returns as rewards no confidence bonus outweighs. ``False`` (Alg. 1 line 16): a fresh bandit. Not in the
+        paper.
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
@@ -633,9 +637,7 @@ class HiP3:
             self.arm_models = [self._copy_model(model) for model in self.arm_models] + self.arm_models
         if self.topk_steps >= total_timesteps:
             raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
-        obs_dim = int(np.prod(self.observation_space.shape))
-        bandit_kwargs = {"seed": self.seed, **self.bandit_kwargs}
-        self.bandit = make_bandit(self.bandit_name, len(self.arm_models), obs_dim, **bandit_kwargs)  # line 16
+        self.bandit = self._make_bandit(len(self.arm_models), self.seed)  # line 16
         dyna = DynaCallback(  # lines 18-21, run by the learner's loop
             online_ensemble,
             self.env_id,
@@ -736,18 +738,24 @@ class HiP3:
     def _warm_start_bandit(self, rollouts: list[list[Transition]]) -> None:
         """
         The bandit's first observations: each top-K policy's selection rollout, cut into the choices the bandit would
-        hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to the policy's arm
-        and to its kept copy.
+        hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to arm k, the policy
+        (kept as it acted there, with ``keep_pool_policies``).
         """
         assert self.bandit is not None
-        n_kept = self.n_online_policies if self.keep_pool_policies else 0
         for k, rollout in enumerate(rollouts):
             observations = [obs[0] for obs, *_ in rollout]
             rewards = [float(reward[0]) for _, _, _, reward, _, _ in rollout]
             dones = [bool(done[0]) for _, _, _, _, done, _ in rollout]
             for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
-                for arm in {k, n_kept + k}:
-                    self.bandit.update(arm, context, value)
+                self.bandit.update(k, context, value)
+
+    def _make_bandit(self, n_arms: int, seed: int | None) -> BaseBandit:
+        """The online bandit over ``n_arms`` arms: ``bandit`` itself, or with kept pool policies its pair tests around it."""
+        obs_dim = int(np.prod(self.observation_space.shape))
+        kwargs = {"seed": seed, **self.bandit_kwargs}
+        if not self.keep_pool_policies:
+            return make_bandit(self.bandit_name, n_arms, obs_dim, **kwargs)
+        return PolicyExpansionBandit(make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs), seed=kwargs["seed"])
 
     def _copy_model(self, model: SAC) -> SAC:
         """An independent copy of a pool model (through its SB3 zip)."""
@@ -846,9 +854,12 @@ class HiP3:
     def _arm_actions(self, observations: np.ndarray, arms: np.ndarray, deterministic: bool) -> np.ndarray:
         """Each state's action from its arm's policy: observations (n, obs_dim), arms (n,) to actions (n, act_dim)."""
         actions = np.zeros((len(observations), *self.action_space.shape), dtype=np.float32)
+        n_kept = self.n_online_policies if self.keep_pool_policies else 0
         for arm in np.unique(arms).tolist():
             rows = arms == arm
-            actions[rows] = self.arm_models[arm].predict(observations[rows], deterministic=deterministic)[0]
+            # A kept pool policy acts as the pool scored it (HierarchicalSAC's real steps too).
+            model = self.arm_models[arm]
+            actions[rows] = model.predict(observations[rows], deterministic=deterministic or arm < n_kept)[0]
         return actions
 
     def _hierarchical_actions(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
@@ -981,8 +992,7 @@ class HiP3:
                     for i in range(state["n_arms"])
                 ]
                 if state["bandit_class"] is not None:
-                    obs_dim = int(np.prod(hip3.observation_space.shape))
-                    hip3.bandit = make_bandit(state["bandit_class"], state["n_arms"], obs_dim, **hip3.bandit_kwargs)
+                    hip3.bandit = hip3._make_bandit(state["n_arms"], None)
                     hip3.bandit.load_state_dict(pickle.loads(archive.read("online/bandit.pkl")))
                 evaluations = pd.read_csv(io.BytesIO(archive.read("online/evaluations.csv"))) if state["n_arms"] else None
                 hip3.evaluations = [] if evaluations is None or evaluations.empty else evaluations.to_dict("records")
