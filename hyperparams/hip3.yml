@@ -35,8 +35,9 @@ paper: &paper
   # too (the critics otherwise value the action box's corners no batch holds). 0: Alg. 1.
   conservative_coef: 0.0
   anchor_steps: null
-  # Not in the paper: each top-K policy also joins the bandit as it was at the switch, never trained, beside its
-  # fine-tuned copy (policy expansion, PEX); false: Alg. 1's K fine-tuned arms.
+  # Not in the paper: each top-K policy also joins the bandit as it was at the switch, never trained and acting
+  # deterministically, beside its fine-tuned copy (policy expansion, PEX); the bandit picks the policy, a pair test
+  # kept or copy; false: Alg. 1's K fine-tuned arms.
   keep_pool_policies: false
   # Not in the paper: the bandit chooses every this many real steps (and at each episode's start), its choice acts
   # for those steps and is rewarded with their discounted return; 1: a choice per step (Alg. 1 lines 23, 25).

@@ -845,6 +845,11 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
     expected_updates = np.zeros(2 * n_trained, dtype=np.int64)
     expected_updates[-1] = TINY_HIP3["gradient_steps"] * learner_steps
     np.testing.assert_array_equal(offline_hip3.arm_updates, expected_updates)
+    # The log says who acted: the kept policy, never its copy.
+    logged = pd.read_csv(tmp_path / "progress.csv")
+    kept_steps = logged[f"bandit/steps_arm{n_trained - 1}"].to_numpy()
+    assert (np.diff(kept_steps) > 0).all() and 0 < kept_steps[-1] <= learner_steps
+    assert (logged[f"bandit/steps_arm{2 * n_trained - 1}"] == 0).all()
     # The kept policy is still one of the pool's snapshots, bit for bit; its copy has moved away from it.
     frozen, trained = offline_hip3.arm_models[n_trained - 1], offline_hip3.arm_models[-1]
 

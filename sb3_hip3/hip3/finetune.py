@@ -434,6 +434,8 @@ class HierarchicalSAC(SAC):
         self.choice = HeldChoice(bandit_horizon, self.gamma)
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
+        #: Real steps each arm acted (a kept pool policy's updates go to its copy: this says who acted).
+        self.arm_steps = np.zeros(len(self.arms), dtype=np.int64)
         #: The bandit's probabilities over arms at every step (T, K) and the arm chosen (T,): Fig. 6/12's heat map.
         self.probabilities: list[np.ndarray] = []
         self.chosen_arms: list[int] = []
@@ -493,12 +495,14 @@ class HierarchicalSAC(SAC):
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
                 self.anchor(trained, t)  # not in Alg. 1 (b = 0 by default): holds the pool policy through the first updates
                 self.arm_updates[trained] += self.gradient_steps
+                self.arm_steps[arm] += 1
                 conservative = self.arms[trained].conservative
                 if conservative is not None and conservative.coef > 0.0:
                     self.logger.record("train/conservative_penalty", conservative.last_value)
                 self.logger.record("bandit/arm", arm)
-                for k, updates in enumerate(self.arm_updates.tolist()):
+                for k, (updates, steps) in enumerate(zip(self.arm_updates.tolist(), self.arm_steps.tolist())):
                     self.logger.record(f"bandit/updates_arm{k}", updates)
+                    self.logger.record(f"bandit/steps_arm{k}", steps)
         callback.on_training_end()
         return self
 
