@@ -272,44 +272,38 @@ def _expansion(n_policies=2, context_dim=3, **kwargs):
     return PolicyExpansionBandit(LinUCB(n_policies, context_dim, seed=0), seed=0, **kwargs)
 
 
-def test_policy_expansion_tries_the_kept_policy_then_its_copy_then_follows_the_better():
+def test_policy_expansion_fine_tunes_with_the_copy_and_deploys_the_kept_policy_until_the_copy_earns_more():
     bandit, context = _expansion(n_policies=2), np.zeros(3)
     bandit.policy_bandit.select = lambda context: 1
-    # Arm k is policy k as kept, arm K + k its copy: the untried kept side first, then the untried copy.
+    # Arm k is policy k as kept, arm K + k its copy. Nothing measured the kept policy yet: one choice of it first.
     assert bandit.select(context) == 1
     bandit.update(1, context, 10.0)
-    assert bandit.select(context) == 3
-    for reward in (11.0, 12.0, 13.0):
+    # Then fine-tuning acts with the copy, and deploys the kept policy while the copy has earned less or nothing.
+    assert bandit.select(context) == 3 and bandit.deployed_sides()[1] == 0
+    bandit.update(3, context, 4.0)
+    assert bandit.select(context) == 3 and bandit.deployed_sides()[1] == 0
+    for reward in (12.0, 14.0, 16.0):
         bandit.update(3, context, reward)
-    bandit.update(1, context, 9.0)
-    # Both tried: the copy's higher mean wins; every update of either side taught the policy bandit about policy 1.
-    assert bandit.select(context) == 3
+    # The copy's mean (11.5) passed the kept policy's (10): deployed as the copy, policy 0 still as kept.
+    np.testing.assert_array_equal(bandit.deployed_sides(), [0, 1])
+    probabilities = bandit.probabilities(context)
+    assert probabilities[1] == probabilities[2] == 0.0 and probabilities[3] > 0.0
+    # Every reward of either side taught the policy bandit about policy 1.
     assert np.count_nonzero(bandit.policy_bandit.b[1]) > 0 and not bandit.policy_bandit.b[0].any()
 
 
-def test_policy_expansion_forgets_returns_older_than_its_window():
-    bandit, context = _expansion(n_policies=1, window=3, c=0.0), np.zeros(3)
+def test_policy_expansion_judges_the_copy_on_its_last_window_rewards():
+    bandit, context = _expansion(n_policies=1, window=3), np.zeros(3)
+    bandit.update(0, context, 10.0)
     for _ in range(5):
-        bandit.update(0, context, 10.0)
         bandit.update(1, context, 2.0)
-    assert bandit.select(context) == 0
+    np.testing.assert_allclose(bandit.recent_means(), [[10.0, 2.0]])
     # The copy improves: within a window of new returns, the old ones no longer hold it back.
-    for _ in range(3):
-        bandit.update(1, context, 12.0)
-    assert bandit.select(context) == 1
-
-
-def test_policy_expansion_pair_test_is_scale_free():
-    choices = []
-    for scale in (1.0, 1000.0):
-        bandit, context = _expansion(n_policies=1, window=4), np.zeros(3)
-        rng, made = np.random.default_rng(0), []
-        for _ in range(40):
-            arm = bandit.select(context)
-            made.append(arm)
-            bandit.update(arm, context, scale * (rng.normal() + (0.5 if arm == 1 else 0.0)))
-        choices.append(made)
-    assert choices[0] == choices[1] and len(set(choices[0])) == 2
+    for reward in (12.0, 12.0):
+        bandit.update(1, context, reward)
+    assert bandit.deployed_sides()[0] == 0
+    bandit.update(1, context, 12.0)
+    assert bandit.deployed_sides()[0] == 1 and np.allclose(bandit.recent_means(), [[10.0, 12.0]])
 
 
 def test_policy_expansion_probabilities_split_each_policys_probability_between_its_sides():
@@ -321,7 +315,8 @@ def test_policy_expansion_probabilities_split_each_policys_probability_between_i
     probabilities = bandit.probabilities(contexts)
     assert probabilities.shape == (5, 6)
     np.testing.assert_allclose(probabilities[:, :3] + probabilities[:, 3:], bandit.policy_bandit.probabilities(contexts))
-    np.testing.assert_allclose(probabilities.sum(axis=1), 1.0)
+    # Each policy has one deployed side.
+    assert ((probabilities[:, :3] == 0.0) | (probabilities[:, 3:] == 0.0)).all()
 
 
 def test_policy_expansion_state_dict_round_trip_gives_identical_futures():
@@ -332,6 +327,7 @@ def test_policy_expansion_state_dict_round_trip_gives_identical_futures():
     restored.load_state_dict(bandit.state_dict())
     contexts = rng.normal(size=(10, 3))
     assert [bandit.select(c) for c in contexts] == [restored.select(c) for c in contexts]
+    np.testing.assert_array_equal(bandit.probabilities(contexts), restored.probabilities(contexts))
     state = bandit.state_dict()
     del state["policy_bandit"]
     with pytest.raises(ValueError, match="policy_bandit"):

@@ -925,6 +925,10 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
             return True
 
     monkeypatch.setattr(LinUCB, "update", record)
+    selected, select_arm = [], PolicyExpansionBandit.select
+    monkeypatch.setattr(
+        PolicyExpansionBandit, "select", lambda self, context: selected.append(select_arm(self, context)) or selected[-1]
+    )
     for key, value in (("keep_pool_policies", True), ("bandit_horizon", horizon), ("warm_start_bandit", True)):
         monkeypatch.setattr(offline_hip3, key, value)
     rollouts = []
@@ -944,8 +948,17 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
         rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
         for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
             expected.append((k, value))
-    # Each policy learns its own choices once, before the first online step (the pair test: on its kept side).
+    # Each policy learns its own choices once, before the first online step (on its kept side).
     assert len(before) == len(expected) > 0
     assert sorted(before) == pytest.approx(sorted(expected))
+    # Measured by the warm start, the kept policies never act while fine-tuning: their copies do, in the real steps and
+    # in the model rollouts (whatever the deployment would choose).
+    n_trained = TINY_HIP3["n_online_policies"]
+    assert len(selected) > 0 and min(selected) >= n_trained
+    acting = []
+    monkeypatch.setattr(offline_hip3, "_arm_actions", lambda observations, arms, deterministic: acting.append(arms))
+    monkeypatch.setattr(offline_hip3, "_bandit_arms", lambda observations, deterministic: np.zeros(len(observations), int))
+    offline_hip3._rollout_actions(np.zeros((4, *offline_hip3.observation_space.shape)))
+    np.testing.assert_array_equal(acting[0], n_trained)
     with pytest.raises(ValueError, match="warm_start_bandit"):
         HiP3("Hopper-v4", warm_start_bandit=True, topk_method="pareto")

@@ -429,36 +429,33 @@ class PolicyExpansionBandit(BaseBandit):
     """
     The bandit over K pool policies that are each kept as they were and fine-tuned as a copy (policy expansion, PEX):
     2K arms, arm k policy k as kept, arm K + k its copy. ``policy_bandit`` (LinUCB in HiP3) chooses the policy from
-    the context, then a test of that policy's own chooses between it as kept and its copy.
+    the context with every return either side of it earned; the two sides are not a bandit's arms but the pool policy
+    and what fine-tuning has made of it:
+
+    - :meth:`select`, how fine-tuning acts: the copy, so that it learns from its own actions (trained on another
+      policy's data, a critic values the actions it never saw; measured: a copy trained while the kept policy acted
+      never caught up in 10,000 steps), after one choice of the kept side if nothing measured it yet.
+    - :meth:`probabilities`, how the fine-tuned pool is deployed (``HiP3.predict``, the evaluations): the kept policy
+      until its copy's mean over its last ``window`` rewards is higher than the kept policy's (over its own last
+      ``window``, a warm start's included); windowed, because the copy changes while it trains and its old returns no
+      longer speak for it.
 
     One bandit over the 2K arms was measured to fail (``benchmarks/results/switch/pool-arms/``): LinUCB fits a linear
     model per arm on the few contexts each has seen and extrapolates, so two identical arms scored -1.7 and -12.2 at
-    the same state. A policy and its copy differ by fine-tuning, not by where they suit, so they are compared on their
-    returns alone; which policy suits a state stays the contextual bandit's question (Eq. 8-9), asked with every return
-    either arm of a policy earns.
-
-    The pair test is UCB1 on each arm's last ``window`` rewards, its bonus ``c s sqrt(2 ln n / n_j)`` in units of s,
-    the pooled standard deviation of those rewards about each arm's mean (the spread of all of them while either arm
-    has one alone), n_j the arm's rewards in the window and n the pair's: scale-free, so returns of any size weigh the
-    same, and windowed, because the copy changes while it trains and its old returns no longer speak for it; the
-    bounded window also keeps the copy tried now and then however long the kept policy leads. An untried arm is
-    played first, the kept one before its copy; exact ties are broken at random.
+    the same state.
 
     :param policy_bandit: the bandit over the K policies (its ``n_arms`` is K).
-    :param c: weight of the pair test's bonus, >= 0.
-    :param window: rewards per arm the pair test remembers, >= 1.
-    :param seed: seed for breaking the pair test's ties.
+    :param window: rewards per side remembered, >= 1.
+    :param seed: unused by the two sides (their choices are deterministic); kept for the bandits' common signature.
     """
 
-    def __init__(self, policy_bandit: BaseBandit, c: float = 1.0, window: int = 10, seed: int | None = None) -> None:
+    def __init__(self, policy_bandit: BaseBandit, window: int = 10, seed: int | None = None) -> None:
         super().__init__(2 * policy_bandit.n_arms, policy_bandit.context_dim, seed)
-        if not c >= 0.0:
-            raise ValueError(f"c must be non-negative, got {c}")
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
             raise ValueError(f"window must be a positive integer, got {window!r}")
         self.policy_bandit = policy_bandit
         self.n_policies = policy_bandit.n_arms
-        self.c, self.window = float(c), int(window)
+        self.window = int(window)
         #: Each (policy, kept = 0 / copy = 1)'s last ``window`` rewards, a ring filled in order, and its reward count.
         self.recent = np.zeros((self.n_policies, 2, self.window))
         self.counts = np.zeros((self.n_policies, 2), dtype=np.int64)
@@ -467,7 +464,7 @@ class PolicyExpansionBandit(BaseBandit):
         return {"recent": self.recent, "counts": self.counts}
 
     def state_dict(self) -> dict[str, Any]:
-        """The pair tests' state and the policy bandit's (``"policy_bandit"``), copies."""
+        """The two sides' rewards and the policy bandit's state (``"policy_bandit"``), copies."""
         return {**super().state_dict(), "policy_bandit": self.policy_bandit.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -477,44 +474,26 @@ class PolicyExpansionBandit(BaseBandit):
         super().load_state_dict(state)
         self.policy_bandit.load_state_dict(state["policy_bandit"])
 
-    def pair_index(self, policy: int) -> np.ndarray:
-        """
-        The pair test's values of policy ``policy`` as kept and as its copy once both were tried, shape (2,): each
-        arm's recent mean reward plus its bonus.
-        """
-        filled = np.minimum(self.counts[policy], self.window)
-        rewards = [self.recent[policy, side, : filled[side]] for side in range(2)]
-        means = np.array([r.mean() for r in rewards])
-        dof = int(filled.sum()) - 2
-        if dof >= 1:
-            spread = np.sqrt(sum(float(((r - m) ** 2).sum()) for r, m in zip(rewards, means)) / dof)
-        else:
-            spread = float(np.concatenate(rewards).std())
-        return means + self.c * spread * np.sqrt(2.0 * np.log(filled.sum()) / filled)
+    def recent_means(self) -> np.ndarray:
+        """(K, 2) mean of each side's last ``window`` rewards (NaN for a side with none)."""
+        filled = np.minimum(self.counts, self.window)
+        totals = np.where(np.arange(self.window) < filled[..., None], self.recent, 0.0).sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(filled > 0, totals / filled, np.nan)
 
-    def _pair_candidates(self, policy: int) -> np.ndarray:
-        """The sides (0 kept, 1 copy) the pair test may play: the first untried one, else those at the top index."""
-        untried = np.flatnonzero(self.counts[policy] == 0)
-        if untried.size > 0:
-            return untried[:1]
-        index = self.pair_index(policy)
-        return np.flatnonzero(index == index.max())
-
-    def _pair_choice(self, policy: int) -> np.ndarray:
-        """(2,) probabilities of kept / copy: the pair test's choice, uniform over exact ties."""
-        probabilities = np.zeros(2)
-        candidates = self._pair_candidates(policy)
-        probabilities[candidates] = 1.0 / candidates.size
-        return probabilities
+    def deployed_sides(self) -> np.ndarray:
+        """(K,) the side each policy is deployed as: 1 (the copy) where its recent mean is higher, else 0 (kept)."""
+        means = self.recent_means()
+        return (np.isfinite(means).all(axis=1) & (means[:, 1] > means[:, 0])).astype(np.int64)
 
     def _probabilities(self, contexts: np.ndarray) -> np.ndarray:
         policies = self.policy_bandit._probabilities(contexts)
-        pairs = np.stack([self._pair_choice(k) for k in range(self.n_policies)])
-        return np.concatenate([policies * pairs[:, 0], policies * pairs[:, 1]], axis=1)
+        copy_deployed = self.deployed_sides().astype(np.float64)
+        return np.concatenate([policies * (1.0 - copy_deployed), policies * copy_deployed], axis=1)
 
     def select(self, context: np.ndarray) -> int:
         policy = self.policy_bandit.select(context)
-        return policy + self.n_policies * int(self.rng.choice(self._pair_candidates(policy)))
+        return policy + self.n_policies * int(self.counts[policy, 0] > 0)
 
     def _update(self, arm: int, context: np.ndarray, reward: float) -> None:
         policy, side = arm % self.n_policies, arm // self.n_policies

@@ -358,10 +358,9 @@ class HierarchicalSAC(SAC):
     :param frozen_models: pool policies kept as they are, as the first bandit arms: arm k < ``len(frozen_models)``
         acts with ``frozen_models[k]``'s policy and never trains, and the step it acts trains arm
         ``len(frozen_models) + k``, its fine-tuned copy (so ``frozen_models[k]`` is ``arm_models[k]`` at the switch).
-        Policy expansion (PEX; Zhang et al., 2023): the pool policy stays available while its copy learns, and the
-        bandit decides per state which acts; first, so that the bandit's ties (before it has learned anything) go to
-        the pool's best policy as it is. A kept policy acts with its deterministic action. Empty (default, Alg. 1):
-        every arm trains.
+        Policy expansion (PEX; Zhang et al., 2023): the pool policy stays available while its copy learns; which of
+        the two acts is the bandit's choice (HiP3's :class:`~sb3_hip3.common.bandits.PolicyExpansionBandit` acts with
+        the copies). A kept policy acts with its deterministic action. Empty (default, Alg. 1): every arm trains.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), the arm it
         chose acts for those steps and its reward is their discounted return (:class:`HeldChoice`); 1 (default, Alg. 1
         lines 23 and 25): a choice per step, rewarded with the step's reward.

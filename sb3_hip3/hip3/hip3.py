@@ -183,13 +183,13 @@ class HiP3:
         (``benchmarks/results/switch``).
     :param anchor_steps: the anchors and the conservative penalty fall linearly to 0 over this many real steps after
         the switch; ``None``: constant.
-    :param keep_pool_policies: every top-K policy also joins the bandit as it was at the switch, never trained, next to
-        its fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy, which trains whenever either acts):
-        policy expansion (PEX; Zhang et al., 2023), not in the paper. A kept policy acts with its deterministic action,
-        as the pool scored it (its exploration noise halved a Hopper policy's return and buys the copy nothing it
-        does not explore itself); ``bandit`` chooses the policy and a pair test the side
-        (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`), so the bandit keeps a pool policy until its
-        copy has caught up. ``False`` (Alg. 1): K arms, all fine-tuned.
+    :param keep_pool_policies: every top-K policy is also kept as it was at the switch, never trained, next to its
+        fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy): policy expansion (PEX; Zhang et al.,
+        2023), not in the paper. Fine-tuning acts and trains with the copies as Alg. 1 does with its arms (after one
+        held choice of the kept policy when no warm start measured it), and :meth:`predict` deploys each policy as
+        kept until its copy's recent returns are higher
+        (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`); a kept policy acts with its deterministic action,
+        as the pool scored it. ``False`` (Alg. 1): K arms, deployed as fine-tuned.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
         acts for those steps and is rewarded with their discounted return
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
@@ -645,7 +645,7 @@ class HiP3:
             rollout_length=self.online_rollout_length,
             rollout_batch_size=self.online_rollout_batch_size,
             model_retain_epochs=self.model_retain_epochs,
-            action_fn=lambda observations: self._hierarchical_actions(observations, deterministic=False),
+            action_fn=self._rollout_actions,
             fit_kwargs=self.model_fit_kwargs,
             # The offline model needs no first fit: roll it out from the first real states (Alg. 1 lines 18-21 at t=0).
             initial_rollout_states=INITIAL_ROLLOUT_STATES,
@@ -866,6 +866,14 @@ class HiP3:
         """Each state's action from the policy the bandit rates highest there (the model rollouts' actor)."""
         observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
         return self._arm_actions(observations, self._bandit_arms(observations, deterministic), deterministic)
+
+    def _rollout_actions(self, observations: np.ndarray) -> np.ndarray:
+        """The model rollouts' actions: the bandit's policy per state, sampled, acting as fine-tuning does (a copy)."""
+        observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
+        arms = self._bandit_arms(observations, deterministic=False)
+        if self.keep_pool_policies:
+            arms = arms % self.n_online_policies + self.n_online_policies
+        return self._arm_actions(observations, arms, deterministic=False)
 
     def predict(
         self,
