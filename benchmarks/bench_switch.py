@@ -36,9 +36,10 @@ can do that, and the variants take them apart:
   arm's critic, each critic update also lowering ``log mean exp Q(s, a)`` over uniform and current-policy actions
   (importance-weighted) and raising ``Q`` at the batch's own actions: whether the actor's run to the action corners
   is the critic extrapolating to actions no batch holds.
-- ``keep_pool``: HiP3's ``keep_pool_policies``: each top-K policy also a bandit arm as the pool left it, never
-  trained and acting deterministically, beside its fine-tuned copy (PEX's policy expansion); the copy trains
-  whenever either acts; a pair test per policy chooses between them.
+- ``keep_pool``: HiP3's ``keep_pool_policies`` (with ``warm``, which it needs): each top-K policy also kept as the
+  pool left it, never trained and acting deterministically, beside its fine-tuned copy (PEX's policy expansion);
+  the copies act and train, and the bandit's policy (row ``bandit``) is deployed as kept until a copy's episodes
+  earn more.
 - ``horizon<h>``: HiP3's ``bandit_horizon=h``: the bandit chooses every h real steps (and at each episode's start),
   its choice acts for those steps and is rewarded with their discounted return (1: a choice per step, Alg. 1).
 - ``warm``: HiP3's ``warm_start_bandit``: the bandit's first observations are the top-K selection's real rollouts,

@@ -275,34 +275,39 @@ def _expansion(n_policies=2, context_dim=3, **kwargs):
 def test_policy_expansion_fine_tunes_with_the_copy_and_deploys_the_kept_policy_until_the_copy_earns_more():
     bandit, context = _expansion(n_policies=2), np.zeros(3)
     bandit.policy_bandit.select = lambda context: 1
-    # Arm k is policy k as kept, arm K + k its copy. Nothing measured the kept policy yet: one choice of it first.
-    assert bandit.select(context) == 1
-    bandit.update(1, context, 10.0)
-    # Then fine-tuning acts with the copy, and deploys the kept policy while the copy has earned less or nothing.
-    assert bandit.select(context) == 3 and bandit.deployed_sides()[1] == 0
-    bandit.update(3, context, 4.0)
-    assert bandit.select(context) == 3 and bandit.deployed_sides()[1] == 0
-    for reward in (12.0, 14.0, 16.0):
-        bandit.update(3, context, reward)
-    # The copy's mean (11.5) passed the kept policy's (10): deployed as the copy, policy 0 still as kept.
+    # Arm k is policy k as kept, arm K + k its copy: fine-tuning always acts with the copy.
+    assert bandit.select(context) == 3
+    bandit.record_return(1, 100.0)
+    # Deployed as kept while the copy has no episode, or earned less.
+    assert bandit.deployed_sides()[1] == 0
+    bandit.record_return(3, 40.0)
+    assert bandit.deployed_sides()[1] == 0
+    for episode_return in (120.0, 140.0, 160.0):
+        bandit.record_return(3, episode_return)
+    # The copy's mean (115) passed the kept policy's (100): deployed as the copy, policy 0 still as kept.
     np.testing.assert_array_equal(bandit.deployed_sides(), [0, 1])
     probabilities = bandit.probabilities(context)
     assert probabilities[1] == probabilities[2] == 0.0 and probabilities[3] > 0.0
-    # Every reward of either side taught the policy bandit about policy 1.
+    # The held choices' rewards teach the policy bandit (either side's, for its policy); episode returns do not.
+    assert not bandit.policy_bandit.b.any()
+    bandit.update(3, context + 1.0, 5.0)
+    bandit.update(1, context + 1.0, 5.0)
     assert np.count_nonzero(bandit.policy_bandit.b[1]) > 0 and not bandit.policy_bandit.b[0].any()
+    with pytest.raises(ValueError, match="finite"):
+        bandit.record_return(3, float("nan"))
 
 
-def test_policy_expansion_judges_the_copy_on_its_last_window_rewards():
-    bandit, context = _expansion(n_policies=1, window=3), np.zeros(3)
-    bandit.update(0, context, 10.0)
+def test_policy_expansion_judges_the_copy_on_its_last_window_episodes():
+    bandit = _expansion(n_policies=1, window=3)
+    bandit.record_return(0, 10.0)
     for _ in range(5):
-        bandit.update(1, context, 2.0)
+        bandit.record_return(1, 2.0)
     np.testing.assert_allclose(bandit.recent_means(), [[10.0, 2.0]])
-    # The copy improves: within a window of new returns, the old ones no longer hold it back.
-    for reward in (12.0, 12.0):
-        bandit.update(1, context, reward)
+    # The copy improves: within a window of new episodes, the old ones no longer hold it back.
+    for episode_return in (12.0, 12.0):
+        bandit.record_return(1, episode_return)
     assert bandit.deployed_sides()[0] == 0
-    bandit.update(1, context, 12.0)
+    bandit.record_return(1, 12.0)
     assert bandit.deployed_sides()[0] == 1 and np.allclose(bandit.recent_means(), [[10.0, 12.0]])
 
 
@@ -310,7 +315,9 @@ def test_policy_expansion_probabilities_split_each_policys_probability_between_i
     bandit = _expansion(n_policies=3)
     rng = np.random.default_rng(1)
     for _ in range(30):
-        bandit.update(int(rng.integers(6)), rng.normal(size=3), float(rng.normal()))
+        arm = int(rng.integers(6))
+        bandit.update(arm, rng.normal(size=3), float(rng.normal()))
+        bandit.record_return(arm, float(rng.normal()))
     contexts = rng.normal(size=(5, 3))
     probabilities = bandit.probabilities(contexts)
     assert probabilities.shape == (5, 6)
@@ -322,7 +329,9 @@ def test_policy_expansion_probabilities_split_each_policys_probability_between_i
 def test_policy_expansion_state_dict_round_trip_gives_identical_futures():
     bandit, rng = _expansion(n_policies=2), np.random.default_rng(2)
     for _ in range(20):
-        bandit.update(int(rng.integers(4)), rng.normal(size=3), float(rng.normal()))
+        arm = int(rng.integers(4))
+        bandit.update(arm, rng.normal(size=3), float(rng.normal()))
+        bandit.record_return(arm, float(rng.normal()))
     restored = _expansion(n_policies=2)
     restored.load_state_dict(bandit.state_dict())
     contexts = rng.normal(size=(10, 3))

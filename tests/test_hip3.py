@@ -24,6 +24,7 @@ from sb3_hip3.hip3 import hip3 as hip3_module
 from sb3_hip3.hip3.finetune import (
     BehaviourAnchor,
     ConservativePenalty,
+    EpisodeStart,
     HeldChoice,
     HierarchicalSAC,
     UncertaintyBrake,
@@ -836,8 +837,9 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
     n_trained = TINY_HIP3["n_online_policies"]
     # The bandit always picks arm K - 1: the last top-K policy as the pool left it.
     monkeypatch.setattr(PolicyExpansionBandit, "select", lambda self, context: n_trained - 1)
-    monkeypatch.setattr(offline_hip3, "keep_pool_policies", True)
-    monkeypatch.setitem(offline_hip3.config, "keep_pool_policies", True)
+    for key in ("keep_pool_policies", "warm_start_bandit"):
+        monkeypatch.setattr(offline_hip3, key, True)
+        monkeypatch.setitem(offline_hip3.config, key, True)
     offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
     learner_steps = 300 - offline_hip3.topk_steps
     assert len(offline_hip3.arm_models) == 2 * n_trained and offline_hip3.bandit.n_arms == 2 * n_trained
@@ -948,13 +950,20 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
         rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
         for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
             expected.append((k, value))
-    # Each policy learns its own choices once, before the first online step (on its kept side).
+    # Each policy learns its own choices once, before the first online step.
     assert len(before) == len(expected) > 0
     assert sorted(before) == pytest.approx(sorted(expected))
-    # Measured by the warm start, the kept policies never act while fine-tuning: their copies do, in the real steps and
-    # in the model rollouts (whatever the deployment would choose).
-    n_trained = TINY_HIP3["n_online_policies"]
-    assert len(selected) > 0 and min(selected) >= n_trained
+    # The kept side of each policy holds its selection episodes' returns, cut at topk_horizon as the copies' are.
+    n_trained, bandit = TINY_HIP3["n_online_policies"], offline_hip3.bandit
+    for k, rollout in enumerate(rollouts):
+        observations = [obs[0] for obs, *_ in rollout]
+        rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
+        episodes = [value for _, value in held_choice_returns(observations, rewards, dones, offline_hip3.topk_horizon, 1.0)]
+        assert bandit.counts[k, 0] == len(episodes) > 0
+        np.testing.assert_allclose(bandit.recent[k, 0, : len(episodes)], episodes)
+    # The kept policies never act while fine-tuning: their copies do, in the real steps and in the model rollouts
+    # (whatever the deployment would choose), and their episodes are recorded.
+    assert len(selected) > 0 and min(selected) >= n_trained and bandit.counts[:, 1].sum() > 0
     acting = []
     monkeypatch.setattr(offline_hip3, "_arm_actions", lambda observations, arms, deterministic: acting.append(arms))
     monkeypatch.setattr(offline_hip3, "_bandit_arms", lambda observations, deterministic: np.zeros(len(observations), int))
@@ -962,3 +971,16 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
     np.testing.assert_array_equal(acting[0], n_trained)
     with pytest.raises(ValueError, match="warm_start_bandit"):
         HiP3("Hopper-v4", warm_start_bandit=True, topk_method="pareto")
+    with pytest.raises(ValueError, match="warm_start_bandit"):
+        HiP3("Hopper-v4", keep_pool_policies=True)
+
+
+def test_an_episode_start_is_the_return_of_its_first_steps_credited_to_the_arm_that_began_it():
+    start, context = EpisodeStart(horizon=3), np.zeros(2)
+    # Episode 1: arm 1 begins it, arm 0 takes over; its first 3 steps count, later ones do not.
+    steps = [(1, 1.0, False), (0, 2.0, False), (0, 4.0, False), (0, 8.0, False), (1, 16.0, True)]
+    # Episode 2: arm 0 begins it and it ends after 2 steps.
+    steps += [(0, 1.0, False), (1, 1.0, True)]
+    measured = [start.add(arm, context, reward, end) for arm, reward, end in steps]
+    assert [m for m in measured if m is not None] == [(1, 7.0), (0, 2.0)]
+    assert measured[2] == (1, 7.0) and measured[6] == (0, 2.0)

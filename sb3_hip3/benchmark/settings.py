@@ -69,9 +69,9 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
 
 #: Raised when a change alters what an opt-in setting computes away from its neutral value: the jobs that set it
 #: rerun, those that leave it neutral keep their results. keep_pool_policies 1: kept policies act deterministically,
-#: a pair test per policy chooses kept or copy; 2: fine-tuning acts with the copies, deployment picks the side
-#: (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`).
-SETTING_REVISIONS: dict[str, int] = {"keep_pool_policies": 2}
+#: a pair test per policy chooses kept or copy; 2: fine-tuning acts with the copies, deployment picks the side on
+#: held-choice returns; 3: on episode returns (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`).
+SETTING_REVISIONS: dict[str, int] = {"keep_pool_policies": 3}
 
 
 def job_settings(job: Job, preset: str) -> dict[str, Any]:

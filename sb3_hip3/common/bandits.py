@@ -429,24 +429,24 @@ class PolicyExpansionBandit(BaseBandit):
     """
     The bandit over K pool policies that are each kept as they were and fine-tuned as a copy (policy expansion, PEX):
     2K arms, arm k policy k as kept, arm K + k its copy. ``policy_bandit`` (LinUCB in HiP3) chooses the policy from
-    the context with every return either side of it earned; the two sides are not a bandit's arms but the pool policy
-    and what fine-tuning has made of it:
+    the context, learning from every reward either side of it earns (:meth:`update`); the two sides are not a
+    bandit's arms but the pool policy and what fine-tuning has made of it:
 
-    - :meth:`select`, how fine-tuning acts: the copy, so that it learns from its own actions (trained on another
-      policy's data, a critic values the actions it never saw; measured: a copy trained while the kept policy acted
-      never caught up in 10,000 steps), after one choice of the kept side if nothing measured it yet.
-    - :meth:`probabilities`, how the fine-tuned pool is deployed (``HiP3.predict``, the evaluations): the kept policy
-      until its copy's mean over its last ``window`` rewards is higher than the kept policy's (over its own last
-      ``window``, a warm start's included); windowed, because the copy changes while it trains and its old returns no
-      longer speak for it.
+    - :meth:`select`, how fine-tuning acts: always the copy, so that it learns from its own actions (measured: a copy
+      trained while the kept policy acted never caught up in 10,000 steps; a critic values the actions it never saw).
+    - :meth:`probabilities`, how the fine-tuned pool is deployed (``HiP3.predict``, the evaluations): each policy as
+      kept until the mean of its copy's last ``window`` episode returns (:meth:`record_return`) is higher than the
+      kept policy's. Episode returns, not the held choices' rewards: on a terminating task a policy that speeds up
+      and falls earns more per choice than one that stays up (measured: deployed on its per-choice returns, a copy
+      scored 6.5 where its kept policy scored 16.7). Windowed, because the copy changes while it trains.
 
     One bandit over the 2K arms was measured to fail (``benchmarks/results/switch/pool-arms/``): LinUCB fits a linear
     model per arm on the few contexts each has seen and extrapolates, so two identical arms scored -1.7 and -12.2 at
     the same state.
 
     :param policy_bandit: the bandit over the K policies (its ``n_arms`` is K).
-    :param window: rewards per side remembered, >= 1.
-    :param seed: unused by the two sides (their choices are deterministic); kept for the bandits' common signature.
+    :param window: episode returns per side remembered, >= 1.
+    :param seed: unused (both sides are chosen deterministically); the bandits' common signature.
     """
 
     def __init__(self, policy_bandit: BaseBandit, window: int = 10, seed: int | None = None) -> None:
@@ -456,7 +456,7 @@ class PolicyExpansionBandit(BaseBandit):
         self.policy_bandit = policy_bandit
         self.n_policies = policy_bandit.n_arms
         self.window = int(window)
-        #: Each (policy, kept = 0 / copy = 1)'s last ``window`` rewards, a ring filled in order, and its reward count.
+        #: Each (policy, kept = 0 / copy = 1)'s last ``window`` episode returns, a ring filled in order, and their count.
         self.recent = np.zeros((self.n_policies, 2, self.window))
         self.counts = np.zeros((self.n_policies, 2), dtype=np.int64)
 
@@ -464,7 +464,7 @@ class PolicyExpansionBandit(BaseBandit):
         return {"recent": self.recent, "counts": self.counts}
 
     def state_dict(self) -> dict[str, Any]:
-        """The two sides' rewards and the policy bandit's state (``"policy_bandit"``), copies."""
+        """The two sides' episode returns and the policy bandit's state (``"policy_bandit"``), copies."""
         return {**super().state_dict(), "policy_bandit": self.policy_bandit.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -474,8 +474,22 @@ class PolicyExpansionBandit(BaseBandit):
         super().load_state_dict(state)
         self.policy_bandit.load_state_dict(state["policy_bandit"])
 
+    def record_return(self, arm: int, episode_return: float) -> None:
+        """
+        An episode's return (over its first steps, the same number of them for both sides) earned by ``arm``.
+
+        :param arm: the kept policy (k) or its copy (K + k).
+        :param episode_return: finite, in reward units.
+        """
+        arm = self._check_arm(arm)
+        if not np.isfinite(episode_return):
+            raise ValueError(f"episode_return must be finite, got {episode_return!r}")
+        policy, side = arm % self.n_policies, arm // self.n_policies
+        self.recent[policy, side, self.counts[policy, side] % self.window] = episode_return
+        self.counts[policy, side] += 1
+
     def recent_means(self) -> np.ndarray:
-        """(K, 2) mean of each side's last ``window`` rewards (NaN for a side with none)."""
+        """(K, 2) mean of each side's last ``window`` episode returns (NaN for a side with none)."""
         filled = np.minimum(self.counts, self.window)
         totals = np.where(np.arange(self.window) < filled[..., None], self.recent, 0.0).sum(axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -492,14 +506,10 @@ class PolicyExpansionBandit(BaseBandit):
         return np.concatenate([policies * (1.0 - copy_deployed), policies * copy_deployed], axis=1)
 
     def select(self, context: np.ndarray) -> int:
-        policy = self.policy_bandit.select(context)
-        return policy + self.n_policies * int(self.counts[policy, 0] > 0)
+        return self.policy_bandit.select(context) + self.n_policies
 
     def _update(self, arm: int, context: np.ndarray, reward: float) -> None:
-        policy, side = arm % self.n_policies, arm // self.n_policies
-        self.policy_bandit.update(policy, context, reward)
-        self.recent[policy, side, self.counts[policy, side] % self.window] = reward
-        self.counts[policy, side] += 1
+        self.policy_bandit.update(arm % self.n_policies, context, reward)
 
 
 BANDITS: dict[str, type[BaseBandit]] = {

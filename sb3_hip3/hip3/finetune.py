@@ -24,7 +24,7 @@ from stable_baselines3.common.utils import get_parameters_by_name
 from stable_baselines3.sac.policies import Actor
 from torch import nn
 
-from sb3_hip3.common.bandits import BaseBandit
+from sb3_hip3.common.bandits import BaseBandit, PolicyExpansionBandit
 from sb3_hip3.common.temperature import cap_entropy_coefficient
 from sb3_hip3.dynamics.dyna import DynaCallback, MixedReplayBuffer
 
@@ -272,6 +272,33 @@ class HeldChoice:
         return finished
 
 
+class EpisodeStart:
+    """
+    The return of each episode's first ``horizon`` real steps (or up to its end, if sooner), undiscounted, credited
+    to the arm that acted its first step: what a deployed policy earns, as the top-K selection measures it.
+
+    :param horizon: steps counted from each episode's start, >= 1.
+    """
+
+    def __init__(self, horizon: int) -> None:
+        self.choice = HeldChoice(horizon, 1.0)
+        #: Whether the next step starts an episode (SB3's ``learn`` starts from a reset env).
+        self.begins = True
+
+    def add(self, arm: int, context: np.ndarray, reward: float, episode_end: bool) -> tuple[int, float] | None:
+        """
+        One real step, acted by ``arm`` in ``context``.
+
+        :return: (the arm that began the episode, its return so far) once ``horizon`` steps or the episode are over,
+            else None.
+        """
+        if self.begins:
+            self.choice.hold(arm, context)
+        measured = self.choice.add(reward, episode_end) if self.choice.arm is not None else None
+        self.begins = episode_end
+        return None if measured is None else (measured[0], measured[2])
+
+
 def held_choice_returns(
     observations: Sequence[np.ndarray], rewards: Sequence[float], dones: Sequence[bool], horizon: int, gamma: float
 ) -> list[tuple[np.ndarray, float]]:
@@ -364,6 +391,9 @@ class HierarchicalSAC(SAC):
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), the arm it
         chose acts for those steps and its reward is their discounted return (:class:`HeldChoice`); 1 (default, Alg. 1
         lines 23 and 25): a choice per step, rewarded with the step's reward.
+    :param episode_horizon: with a :class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`, each real episode's
+        return over its first ``episode_horizon`` steps (or to its end) is recorded for the arm that acted its first
+        step (:meth:`~sb3_hip3.common.bandits.PolicyExpansionBandit.record_return`); ``None``: none recorded.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -385,6 +415,7 @@ class HierarchicalSAC(SAC):
         anchor_steps: int | None = None,
         frozen_models: Sequence[Any] = (),
         bandit_horizon: int = 1,
+        episode_horizon: int | None = None,
         **kwargs: Any,
     ) -> None:
         if uncertainty_brake < 0.0:
@@ -403,6 +434,8 @@ class HierarchicalSAC(SAC):
             raise ValueError("HierarchicalSAC needs at least one arm")
         if len(frozen_models) > len(arm_models):
             raise ValueError(f"{len(frozen_models)} frozen policies for {len(arm_models)} arms: each needs a fine-tuned copy")
+        if episode_horizon is not None and not isinstance(bandit, PolicyExpansionBandit):
+            raise ValueError("episode_horizon records episode returns for a PolicyExpansionBandit's sides: got another bandit")
         if bandit.n_arms != len(arm_models) + len(frozen_models):
             raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models) + len(frozen_models)} policies")
         first = arm_models[0]
@@ -431,6 +464,7 @@ class HierarchicalSAC(SAC):
         self.arms = [self._make_frozen_arm(model, trained[k], n_frozen + k) for k, model in enumerate(frozen_models)]
         self.arms += trained
         self.choice = HeldChoice(bandit_horizon, self.gamma)
+        self.episode_start = None if episode_horizon is None else EpisodeStart(episode_horizon)
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
         #: Real steps each arm acted (a kept pool policy's updates go to its copy: this says who acted).
@@ -489,6 +523,10 @@ class HierarchicalSAC(SAC):
                 finished = self.choice.add(reward, episode_end)
                 if finished is not None:
                     self.bandit.update(*finished)  # line 25
+                measured = None if self.episode_start is None else self.episode_start.add(arm, state, reward, episode_end)
+                if measured is not None:
+                    assert isinstance(self.bandit, PolicyExpansionBandit)
+                    self.bandit.record_return(*measured)
                 if trained != arm:
                     self.select_arm(trained)
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27

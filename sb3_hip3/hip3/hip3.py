@@ -185,9 +185,9 @@ class HiP3:
         the switch; ``None``: constant.
     :param keep_pool_policies: every top-K policy is also kept as it was at the switch, never trained, next to its
         fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy): policy expansion (PEX; Zhang et al.,
-        2023), not in the paper. Fine-tuning acts and trains with the copies as Alg. 1 does with its arms (after one
-        held choice of the kept policy when no warm start measured it), and :meth:`predict` deploys each policy as
-        kept until its copy's recent returns are higher
+        2023), not in the paper; needs ``warm_start_bandit``. Fine-tuning acts and trains with the copies as Alg. 1
+        does with its arms, and :meth:`predict` deploys each policy as kept until its copy's recent real episodes
+        earned more over their first ``topk_horizon`` steps than the kept policy's top-K selection rollouts
         (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`); a kept policy acts with its deterministic action,
         as the pool scored it. ``False`` (Alg. 1): K arms, deployed as fine-tuned.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
@@ -287,6 +287,8 @@ class HiP3:
         )
         if warm_start_bandit and topk_method != "online":
             raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
+        if keep_pool_policies and not warm_start_bandit:
+            raise ValueError("keep_pool_policies judges a kept policy by its top-K rollouts: needs warm_start_bandit")
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
@@ -739,7 +741,7 @@ class HiP3:
         """
         The bandit's first observations: each top-K policy's selection rollout, cut into the choices the bandit would
         hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to arm k, the policy
-        (kept as it acted there, with ``keep_pool_policies``).
+        (kept as it acted there, with ``keep_pool_policies``, whose episode returns they also are).
         """
         assert self.bandit is not None
         for k, rollout in enumerate(rollouts):
@@ -748,6 +750,10 @@ class HiP3:
             dones = [bool(done[0]) for _, _, _, _, done, _ in rollout]
             for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
                 self.bandit.update(k, context, value)
+            if isinstance(self.bandit, PolicyExpansionBandit):
+                # The selection's episodes, cut at topk_horizon as the copies' are (HierarchicalSAC episode_horizon).
+                for _, value in held_choice_returns(observations, rewards, dones, self.topk_horizon, 1.0):
+                    self.bandit.record_return(k, value)
 
     def _make_bandit(self, n_arms: int, seed: int | None) -> BaseBandit:
         """The online bandit over ``n_arms`` arms: ``bandit`` itself, or with kept pool policies its pair tests around it."""
@@ -823,6 +829,7 @@ class HiP3:
             anchor_steps=self.anchor_steps,
             frozen_models=self.arm_models[:n_frozen],
             bandit_horizon=self.bandit_horizon,
+            episode_horizon=self.topk_horizon if self.keep_pool_policies else None,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             batch_size=self.batch_size,
