@@ -129,6 +129,13 @@ midi:
   model_train_freq: 1000
   online_rollout_batch_size: 10000
   gradient_steps: 5
+  # Not in the paper, by measurement (benchmarks/results/mini-ablation-arms, mini, Hopper random, 3 seeds): each top-K
+  # policy kept beside its fine-tuned copy and deployed until the copy's episodes earn more, the bandit's choice held
+  # for 100 steps and warm-started from the selection rollouts: same task 22.0 +- 9.0 against Alg. 1's 14.6 +- 14.7,
+  # novel 13.5 +- 4.3 against 6.1 +- 1.3, higher in 6 of 6 seeds. The paper block keeps Alg. 1.
+  keep_pool_policies: true
+  bandit_horizon: 100
+  warm_start_bandit: true
 
 # Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
 # updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50, capped) and 10 policies; online: 10,000 real steps with 5
@@ -155,6 +162,13 @@ mini:
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
+  # Not in the paper, by measurement (benchmarks/results/mini-ablation-arms, mini, Hopper random, 3 seeds): each top-K
+  # policy kept beside its fine-tuned copy and deployed until the copy's episodes earn more, the bandit's choice held
+  # for 100 steps and warm-started from the selection rollouts: same task 22.0 +- 9.0 against Alg. 1's 14.6 +- 14.7,
+  # novel 13.5 +- 4.3 against 6.1 +- 1.3, higher in 6 of 6 seeds. The paper block keeps Alg. 1.
+  keep_pool_policies: true
+  bandit_horizon: 100
+  warm_start_bandit: true
   eval_freq: 1000
   n_eval_episodes: 10             # PROTOCOL.md
 

@@ -92,6 +92,9 @@ midi:
   model_train_freq: 1000
   online_rollout_batch_size: 10000
   gradient_steps: 5
+  keep_pool_policies: true        # as hip3.yml's (benchmarks/results/mini-ablation-arms)
+  bandit_horizon: 100
+  warm_start_bandit: true
 
 # hip3.yml's mini: offline 5 x (18 + 2 x 1) x 200 = 20,000 SAC updates and 10 policies; online 10,000 real steps with 5
 # updates each. The paper's five penalties.
@@ -112,6 +115,9 @@ mini:
   model_train_freq: 1000
   online_rollout_batch_size: 5000
   gradient_steps: 5
+  keep_pool_policies: true        # as hip3.yml's (benchmarks/results/mini-ablation-arms)
+  bandit_horizon: 100
+  warm_start_bandit: true
   eval_freq: 1000
   n_eval_episodes: 10
   offline_tau: 0.02
