@@ -61,9 +61,10 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "critic": {f"critic={name}": {"conservative_coef": coef} for name, coef in (("sac", 0.0), ("cql1", 1.0), ("cql5", 5.0))},
     # Not in the paper: the pool policies kept beside their fine-tuned copies (PEX; deployed until a copy's episodes
     # earn more), the bandit's choice held for 100 real steps and rewarded with their return (Alg. 1 lines 23, 25: one
-    # step), and the bandit started from the top-K selection's rollouts (Alg. 1 line 16: a fresh one).
+    # step), and the bandit started from the top-K selection's rollouts (Alg. 1 line 16: a fresh one). On in mini and
+    # midi, so Alg. 1 is named in full.
     "arms": {
-        "arms=finetuned": {},
+        "arms=finetuned": {"keep_pool_policies": False, "bandit_horizon": 1, "warm_start_bandit": False},
         "arms=finetuned+pool, held 100, warm": {"keep_pool_policies": True, "bandit_horizon": 100, "warm_start_bandit": True},
     },
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
