@@ -39,7 +39,11 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
-    "topk": {f"topk={method}": {"topk_method": method} for method in ("online", "pareto", "model", "fqe")},
+    # Without the kept-policy guard and the warm start, which read the online selection's rollouts the others lack.
+    "topk": {
+        f"topk={method}": {"topk_method": method, "keep_pool_policies": False, "warm_start_bandit": False}
+        for method in ("online", "pareto", "model", "fqe")
+    },
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
     "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
     # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
