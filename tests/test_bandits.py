@@ -269,7 +269,7 @@ def test_linucb_constructor_validation(kwargs):
 
 
 def _expansion(n_policies=2, context_dim=3, **kwargs):
-    return PolicyExpansionBandit(LinUCB(n_policies, context_dim, seed=0), seed=0, **kwargs)
+    return PolicyExpansionBandit(LinUCB(n_policies, context_dim, seed=0), **kwargs)
 
 
 def test_policy_expansion_fine_tunes_with_the_copy_and_deploys_the_kept_policy_until_the_copy_earns_more():

@@ -446,11 +446,11 @@ class PolicyExpansionBandit(BaseBandit):
 
     :param policy_bandit: the bandit over the K policies (its ``n_arms`` is K).
     :param window: episode returns per side remembered, >= 1.
-    :param seed: unused (both sides are chosen deterministically); the bandits' common signature.
     """
 
-    def __init__(self, policy_bandit: BaseBandit, window: int = 10, seed: int | None = None) -> None:
-        super().__init__(2 * policy_bandit.n_arms, policy_bandit.context_dim, seed)
+    def __init__(self, policy_bandit: BaseBandit, window: int = 10) -> None:
+        # No seed: the policy bandit breaks its own ties, and the side is chosen without any.
+        super().__init__(2 * policy_bandit.n_arms, policy_bandit.context_dim)
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
             raise ValueError(f"window must be a positive integer, got {window!r}")
         self.policy_bandit = policy_bandit

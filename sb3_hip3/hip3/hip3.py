@@ -756,12 +756,12 @@ class HiP3:
                     self.bandit.record_return(k, value)
 
     def _make_bandit(self, n_arms: int, seed: int | None) -> BaseBandit:
-        """The online bandit over ``n_arms`` arms: ``bandit`` itself, or with kept pool policies its pair tests around it."""
+        """The online bandit over ``n_arms`` arms: ``bandit``, or over kept pool policies a PolicyExpansionBandit of it."""
         obs_dim = int(np.prod(self.observation_space.shape))
         kwargs = {"seed": seed, **self.bandit_kwargs}
         if not self.keep_pool_policies:
             return make_bandit(self.bandit_name, n_arms, obs_dim, **kwargs)
-        return PolicyExpansionBandit(make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs), seed=kwargs["seed"])
+        return PolicyExpansionBandit(make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs))
 
     def _copy_model(self, model: SAC) -> SAC:
         """An independent copy of a pool model (through its SB3 zip)."""
