@@ -29,6 +29,7 @@ The values of the :data:`KWARGS_KEYS` (``policy_kwargs``, ``ensemble_kwargs``, .
 """
 
 import ast
+import copy
 import inspect
 import os
 import re
@@ -69,7 +70,7 @@ ACTIVATION_FUNCTIONS: dict[str, type[nn.Module]] = {
 #: Set by whoever runs the algorithm (rl-zoo passes them as arguments of its own), never by a file.
 CALLER_ARGUMENTS = ("self", "env", "seed", "verbose", "device", "tensorboard_log", "_init_setup_model", "kwargs")
 #: HiP3's arguments of the same kind: where its files go and how its jobs run.
-HIP3_CALLER_ARGUMENTS = ("env_id", "run_dir", "n_jobs", "log_formats")
+HIP3_CALLER_ARGUMENTS = ("env_id", "run_dir", "n_jobs", "executor", "log_formats")
 #: Keys a face reads around the learner in every file: the online budget and the policy class.
 FACE_KEYS = ("n_timesteps", "policy")
 
@@ -167,14 +168,24 @@ def base_env_id(env_id: str) -> str | None:
     return None if match is None else match["name"] + match["version"]
 
 
+#: Parsed files by (path, modification time, size): a benchmark reads the same few files for every job's settings
+#: hash, and pure-Python YAML parsing was most of its planning time (``benchmarks/results/ray.md``).
+_PARSED: dict[tuple[str, int, int], dict[str, Any]] = {}
+
+
 def _read_yaml(path: Path) -> dict[str, Any]:
-    with open(path) as file:
-        content = yaml.safe_load(file)
-    if content is None:
-        return {}
-    if not isinstance(content, dict) or not all(isinstance(block, dict) for block in content.values()):
-        raise ValueError(f"{path}: expected a mapping of blocks (env ids and presets) to mappings of hyper-parameters")
-    return content
+    status = os.stat(path)
+    key = (os.path.abspath(path), status.st_mtime_ns, status.st_size)
+    if key not in _PARSED:
+        with open(path) as file:
+            content = yaml.safe_load(file)
+        if content is None:
+            content = {}
+        if not isinstance(content, dict) or not all(isinstance(block, dict) for block in content.values()):
+            raise ValueError(f"{path}: expected a mapping of blocks (env ids and presets) to mappings of hyper-parameters")
+        _PARSED[key] = content
+    # A copy: callers merge into and pop from what they are given; an edited file has a new key and is read again.
+    return copy.deepcopy(_PARSED[key])
 
 
 def _env_block(content: dict[str, Any], env_id: str, path: Path) -> tuple[str, dict[str, Any]] | None:

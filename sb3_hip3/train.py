@@ -32,6 +32,7 @@ from sb3_hip3.baselines import MOPO_CONFIGS
 from sb3_hip3.common.evaluation import EVALUATION_COLUMNS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import write_text_atomically
+from sb3_hip3.common.parallel import EXECUTORS, check_executor
 from sb3_hip3.common.pareto import reference_vectors
 from sb3_hip3.data import DATASET_KINDS, OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ModelEnvVecEnv
@@ -76,12 +77,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="online budget (overrides the YAML)")
     parser.add_argument("--data-dir", default="data", help="where <family>-<kind>.npz datasets are found / generated")
     parser.add_argument("--n-jobs", type=int, default=None, help="processes for HiP3's reference vectors")
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="process",
+        help="where HiP3's reference-vector jobs run: local processes or Ray tasks (RAY_ADDRESS: a cluster's)",
+    )
     parser.add_argument("--device", default="auto")
     parser.add_argument("-v", "--verbose", type=int, default=1)
     args = parser.parse_args(argv)
     for env_id in filter(None, (args.env, args.online_env)):
         if env_id not in gym.registry:
             parser.error(f"unknown env id {env_id!r}")
+    if args.executor == "ray":
+        try:
+            check_executor(args.executor)
+        except ImportError as error:
+            parser.error(str(error))
     if args.online_env is not None:
         # Before any offline work: policies trained on --env's data must be able to act in the online task.
         problem = online_task_mismatch(args.env, args.online_env)
@@ -226,6 +238,7 @@ def train_hip3(args: argparse.Namespace, hyperparams: dict[str, Any], folder: st
         hyperparams,
         run_dir=folder,
         n_jobs=args.n_jobs,
+        executor=args.executor,
         log_formats=("csv", "tensorboard"),
         seed=args.seed,
         device=args.device,

@@ -332,8 +332,8 @@ def test_yaml_anchor_merge_in_conf_file(tmp_path):
 def test_allowed_keys_are_the_constructors_arguments_a_file_may_set(tmp_path):
     # Read from the signatures: a constructor argument is a file key unless the caller sets it.
     hip3_arguments = set(inspect.signature(HiP3.__init__).parameters)
-    assert hp.ALLOWED_KEYS["hip3"] == hip3_arguments - {"self", "env_id", "run_dir", "n_jobs", "log_formats", "seed",
-                                                         "device", "verbose"} | {"n_timesteps", "policy"}  # fmt: skip
+    caller = {"self", "env_id", "run_dir", "n_jobs", "executor", "log_formats", "seed", "device", "verbose"}
+    assert hp.ALLOWED_KEYS["hip3"] == hip3_arguments - caller | {"n_timesteps", "policy"}
     assert hp.ALLOWED_KEYS["mosaic"] >= set(inspect.signature(MOSAIC.__init__).parameters) - set(hp.CALLER_ARGUMENTS)
     assert {"learning_starts", "train_freq", "policy_kwargs"} <= hp.ALLOWED_KEYS["sac"]
     # MBPO fixes its replay buffer class and takes its model's settings; MOPO + MBPO adds the offline stage's.

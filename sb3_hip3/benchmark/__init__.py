@@ -1,5 +1,6 @@
 """
-The benchmark protocol (PROTOCOL.md) as a list of independent, resumable jobs on a local process pool.
+The benchmark protocol (PROTOCOL.md) as a list of independent, resumable jobs on a local process pool or, with
+``--ray``, a Ray cluster.
 
     python -m sb3_hip3.benchmark --preset mini --data-dir ../shared/datasets --seeds 0 1 2 --jobs 2
 
@@ -21,7 +22,7 @@ The package, one job per module, each importing only those before it: :mod:`~sb3
 cells, ablations, :class:`Job`), :mod:`~sb3_hip3.benchmark.settings` (what a job's result depends on, its hash),
 :mod:`~sb3_hip3.benchmark.store` (where files go, which jobs are done), :mod:`~sb3_hip3.benchmark.runners` (what each
 job does), :mod:`~sb3_hip3.benchmark.report` (the csvs, curves and ``REPORT.md``), :mod:`~sb3_hip3.benchmark.schedule`
-(the plan and the process pool) and :mod:`~sb3_hip3.benchmark.cli`.
+(the plan, and the executor that runs it: processes or Ray) and :mod:`~sb3_hip3.benchmark.cli`.
 """
 
 import sb3_hip3  # noqa: F401  (registers the novel envs)

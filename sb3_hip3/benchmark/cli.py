@@ -25,6 +25,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", nargs="+", default=None, help="with --ablation: its variants to run, e.g. K=1 K=3")
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (one torch thread each)")
     parser.add_argument("--device", default="cpu", help="PyTorch device of every job (default: %(default)s)")
+    parser.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="run the jobs as Ray tasks: 'local' starts Ray here with --jobs CPUs, an address (or 'auto') joins a cluster",
+    )
+    parser.add_argument("--gpus-per-job", type=float, default=0.25, help="with --ray and a CUDA --device: GPU share per job")
     args = parser.parse_args(argv)
     cells = list(TRACKED_CELLS)
     if args.only:
@@ -48,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
         command=command,
         variants=args.variants,
         device=args.device,
+        ray_address=args.ray,
+        gpus_per_job=args.gpus_per_job,
     )
     print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
     return 0

@@ -1,14 +1,14 @@
 """
 The plan (the jobs of a benchmark or an ablation in dependency stages, and each job's prerequisites) and
-:func:`run_benchmark`, which runs the jobs not yet done on a local process pool, each as soon as its prerequisites
-are done, and writes the report.
+:func:`run_benchmark`, which runs the jobs not yet done on a local process pool or a Ray cluster, each as soon as its
+prerequisites are done, and writes the report.
 """
 
-import multiprocessing
+import contextlib
 import os
 import tempfile
-from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import replace
 from typing import Any
 
@@ -29,6 +29,7 @@ from sb3_hip3.benchmark.report import collect_pools, collect_runs, collect_switc
 from sb3_hip3.benchmark.runners import execute
 from sb3_hip3.benchmark.settings import preset_settings
 from sb3_hip3.benchmark.store import Layout, is_done
+from sb3_hip3.common.parallel import process_executor, ray_executor
 from sb3_hip3.peers import ensure_d3rlpy_venv
 from sb3_hip3.recipes import make_pool_builder
 
@@ -165,13 +166,21 @@ def run_benchmark(
     command: str | None = None,
     variants: Sequence[str] | None = None,
     device: str = "cpu",
+    ray_address: str | None = None,
+    gpus_per_job: float = 0.25,
 ) -> pd.DataFrame:
     """
     Run (or resume) the benchmark and write ``runs.csv``, ``REPORT.md`` and the curves under ``<out_dir>/<preset>``.
 
+    :param jobs: parallel jobs: the local processes, or the CPUs of the local Ray instance ``ray_address="local"``
+        starts.
     :param command: the command line to quote in the report.
     :param variants: with ``ablation``, the variants to run (default: all); the report covers every finished one.
     :param device: PyTorch device of every job's networks (``"cpu"``: the protocol's one thread per job).
+    :param ray_address: None runs the jobs in local processes; otherwise each job is a Ray task of one CPU, retried
+        once if it fails, on a local Ray (``"local"``) or the cluster at this address (``"auto"``, ``"<head>:6379"``),
+        whose every node must see ``out_dir`` and ``data_dir`` at the same paths.
+    :param gpus_per_job: with Ray and a CUDA ``device``, the share of a GPU each job asks for.
     :return: the runs table (one row per evaluation of every finished online job).
     """
     unknown = set(methods) - set(METHODS)
@@ -183,11 +192,17 @@ def run_benchmark(
         raise ValueError("variants selects among an ablation's variants: give the ablation too")
     if ablation is not None:
         check_ablation(ablation, cells, preset, variants)
+    if ray_address is not None:
+        # Ray workers do not share this process's working folder.
+        out_dir, data_dir = os.path.abspath(out_dir), None if data_dir is None else os.path.abspath(data_dir)
     root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
     layout = Layout(root, data_dir, preset, results_root=out_dir)
+    # What a job reads from outside the results folder: the ready datasets (those the benchmark makes land inside it)
+    # and the d3rlpy peers' venv.
+    inputs = {path for path in (layout.dataset_path(*cell) for cell in cells) if os.path.exists(path)}
     if any(method in PEER_METHODS for method in methods):
         # Built once here (minutes, a download), not inside the first peer job.
-        ensure_d3rlpy_venv()
+        inputs.add(ensure_d3rlpy_venv())
     stages = plan(preset, cells, tasks, seeds, methods, ablation, layout, variants)
     needs = prerequisites(stages)
     # In plan order, so that a free worker takes the earliest stage's job whose prerequisites are done.
@@ -196,13 +211,12 @@ def run_benchmark(
     bar = tqdm(total=len(needs), desc="benchmark jobs", unit="job", disable=not progress_bar)
     bar.update(len(finished))
     failures: list[str] = []
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context) as executor:
+    with _job_executor(jobs, ray_address, device, gpus_per_job, layout.root, sorted(inputs)) as (executor, slots):
         running: dict[Future, Job] = {}
         while True:
             # After a failure no job starts (its dependents would fail too); the running ones finish.
             ready = [job for job in waiting if needs[job] <= finished] if not failures else []
-            for job in ready[: jobs - len(running)]:
+            for job in ready[: slots - len(running)]:
                 waiting.remove(job)
                 running[executor.submit(execute, job, layout, preset, device)] = job
             if not running:
@@ -221,3 +235,21 @@ def run_benchmark(
     if failures:
         raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures))
     return runs
+
+
+@contextlib.contextmanager
+def _job_executor(
+    jobs: int, ray_address: str | None, device: str, gpus_per_job: float, root: str, inputs: Sequence[str]
+) -> Iterator[tuple[Executor, int]]:
+    """
+    The executor of the benchmark's jobs and how many of them run at once: ``jobs`` local processes, or Ray tasks
+    (as many as the cluster has CPUs, a failed one retried once) after every node is seen to reach ``root`` and
+    ``inputs``. A Ray instance this started is shut down after.
+    """
+    if ray_address is None:
+        with process_executor(jobs) as executor:
+            yield executor, jobs
+        return
+    num_gpus = gpus_per_job if device.startswith("cuda") else 0.0
+    with ray_executor(ray_address, jobs, root, inputs, num_gpus) as executor:
+        yield executor, executor.capacity

@@ -1,15 +1,15 @@
 """HiP3: Hierarchical Pareto Policy Pool (Algorithm 1), offline pool building and online bandit fine-tuning."""
 
+import contextlib
 import dataclasses
 import io
 import json
-import multiprocessing
 import os
 import pickle
 import tempfile
 import zipfile
-from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +22,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
@@ -29,6 +30,7 @@ from sb3_hip3.common.bandits import BaseBandit, PolicyExpansionBandit, make_band
 from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, write_text_atomically
+from sb3_hip3.common.parallel import check_executor, process_executor, ray_executor
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
@@ -143,7 +145,12 @@ class HiP3:
         folder made at the first write (a HiP3 only built or loaded leaves none). Reusing a folder resumes the run it
         holds.
     :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
-        1 runs them in this process.
+        1 runs them in this process. With ``executor="ray"``: the CPUs of the local Ray instance started when this
+        process is not connected to Ray yet.
+    :param executor: where the reference-vector jobs run: ``"process"``, local spawn processes; ``"ray"``, one Ray task
+        of one CPU each (and a 1 / n_reference_vectors GPU share on CUDA) on the Ray this process is connected to,
+        else the cluster ``RAY_ADDRESS`` names, else a local instance; the run folder must be one every node sees.
+        The pool is the same either way for the same seed.
     :param kappa: temperature of ``u_hat = exp(-u / kappa)``; ``"auto"`` (default) sets it after the model fit so that
         the median u_hat on the dataset is 0.5 (:func:`~sb3_hip3.common.uncertainty.auto_kappa`), whatever the
         env's units of u.
@@ -266,6 +273,7 @@ class HiP3:
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
         n_jobs: int | None = None,
+        executor: str = "process",
         log_formats: Sequence[str] = ("csv",),
         seed: int | None = None,
         device: str = "auto",
@@ -289,6 +297,7 @@ class HiP3:
             raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
         if keep_pool_policies and not warm_start_bandit:
             raise ValueError("keep_pool_policies judges a kept policy by its top-K rollouts: needs warm_start_bandit")
+        check_executor(executor)
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
         if online_objective not in ONLINE_OBJECTIVES:
@@ -329,6 +338,7 @@ class HiP3:
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
+        self.executor = executor
         self.log_formats = tuple(log_formats)
         self.seed = seed
         self.device = device
@@ -477,11 +487,13 @@ class HiP3:
 
     def _offline_jobs(self, vectors: np.ndarray, dataset: OfflineDataset) -> list[ReferenceVectorJob]:
         """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
-        start_states_path = os.path.join(self.run_dir, "model", "start_states.npy")
+        # A Ray worker on another node does not share this process's working folder: it needs absolute paths.
+        run_dir = os.path.abspath(self.run_dir) if self.executor == "ray" else self.run_dir
+        start_states_path = os.path.join(run_dir, "model", "start_states.npy")
         if not os.path.exists(start_states_path):
             with atomic_path(start_states_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.observations)
-        actions_path = os.path.join(self.run_dir, "model", "dataset_actions.npy")
+        actions_path = os.path.join(run_dir, "model", "dataset_actions.npy")
         if self.bc_steps and not os.path.exists(actions_path):
             with atomic_path(actions_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.actions)
@@ -508,8 +520,8 @@ class HiP3:
                 reference_vector=(float(vector[0]), float(vector[1])),
                 plus=(float(plus[0]), float(plus[1])),
                 minus=(float(minus[0]), float(minus[1])),
-                job_dir=os.path.join(self.run_dir, "offline", f"ref{i}"),
-                ensemble_path=os.path.join(self.run_dir, "model", "ensemble.pt"),
+                job_dir=os.path.join(run_dir, "offline", f"ref{i}"),
+                ensemble_path=os.path.join(run_dir, "model", "ensemble.pt"),
                 start_states_path=start_states_path,
                 bc_steps=self.bc_steps,
                 actions_path=actions_path if self.bc_steps else None,
@@ -551,7 +563,10 @@ class HiP3:
         write_text_atomically(path, json.dumps(description, indent=2))
 
     def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
-        """Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, with a progress bar over blocks."""
+        """
+        Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, as Ray tasks with ``executor="ray"``, with
+        a progress bar over blocks.
+        """
         total_blocks = sum(len(job.plan()) for job in jobs)
         bar = tqdm(total=total_blocks, desc="offline blocks", unit="block", disable=not progress_bar)
 
@@ -559,15 +574,14 @@ class HiP3:
             return sum(read_progress(job.job_dir)["blocks_done"] for job in jobs)
 
         bar.update(blocks_done())
-        if self.n_jobs == 1:
+        if self.n_jobs == 1 and self.executor == "process":
             records = []
             for job in jobs:
                 records += run_reference_vector_job(job)
                 bar.update(blocks_done() - bar.n)
             bar.close()
             return records
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=self.n_jobs, mp_context=context) as executor:
+        with self._job_executor(len(jobs)) as executor:
             futures: dict[Future, int] = {executor.submit(run_reference_vector_job, job): job.index for job in jobs}
             pending = set(futures)
             while pending:
@@ -576,6 +590,18 @@ class HiP3:
             results = {futures[future]: future.result() for future in futures}
         bar.close()
         return [record for index in sorted(results) for record in results[index]]
+
+    @contextlib.contextmanager
+    def _job_executor(self, n_jobs: int) -> Iterator[Executor]:
+        """The executor of ``n_jobs`` reference-vector jobs (see ``executor``); a Ray this made is shut down after."""
+        if self.executor == "process":
+            with process_executor(self.n_jobs) as executor:
+                yield executor
+            return
+        num_gpus = 1.0 / n_jobs if get_device(self.device).type == "cuda" else 0.0
+        address = os.environ.get("RAY_ADDRESS", "local")
+        with ray_executor(address, self.n_jobs, os.path.abspath(self.run_dir), num_gpus=num_gpus) as executor:
+            yield executor
 
     def _select_offline_policies(self, records: list[dict[str, Any]]) -> ParetoPool:
         """Line 13: the pool of all snapshots, cut to its top ``n_offline_policies`` by non-dominated sorting."""
@@ -984,7 +1010,13 @@ class HiP3:
                 state = json.loads(archive.read("hip3.json"))
                 if state.get("format") != FORMAT:
                     raise ValueError(f"unknown format {state.get('format')!r}")
-                config = {**pickle.loads(archive.read("config.pkl")), "device": device, "run_dir": run_dir}
+                # Where its jobs would run is this machine's choice, not the file's: one saved on Ray loads without it.
+                config = {
+                    **pickle.loads(archive.read("config.pkl")),
+                    "device": device,
+                    "run_dir": run_dir,
+                    "executor": "process",
+                }
                 hip3 = cls(**config)
                 hip3.kappa_value = state["kappa_value"]
                 scale = state["objective_scale"]
