@@ -211,7 +211,7 @@ def run_benchmark(
     bar = tqdm(total=len(needs), desc="benchmark jobs", unit="job", disable=not progress_bar)
     bar.update(len(finished))
     failures: list[str] = []
-    with _job_executor(jobs, ray_address, device, gpus_per_job, layout.root, sorted(inputs)) as (executor, slots):
+    with _job_executor(jobs, ray_address, device, gpus_per_job, out_dir, sorted(inputs)) as (executor, slots):
         running: dict[Future, Job] = {}
         while True:
             # After a failure no job starts (its dependents would fail too); the running ones finish.
@@ -239,17 +239,18 @@ def run_benchmark(
 
 @contextlib.contextmanager
 def _job_executor(
-    jobs: int, ray_address: str | None, device: str, gpus_per_job: float, root: str, inputs: Sequence[str]
+    jobs: int, ray_address: str | None, device: str, gpus_per_job: float, results_root: str, inputs: Sequence[str]
 ) -> Iterator[tuple[Executor, int]]:
     """
     The executor of the benchmark's jobs and how many of them run at once: ``jobs`` local processes, or Ray tasks
-    (as many as the cluster has CPUs, a failed one retried once) after every node is seen to reach ``root`` and
-    ``inputs``. A Ray instance this started is shut down after.
+    (as many as the cluster has CPUs, a failed one retried once) after every node is seen to reach ``results_root``
+    (this benchmark's folder and the sibling ones whose finished twins a job copies) and ``inputs``. A Ray instance
+    this started is shut down after.
     """
     if ray_address is None:
         with process_executor(jobs) as executor:
             yield executor, jobs
         return
     num_gpus = gpus_per_job if device.startswith("cuda") else 0.0
-    with ray_executor(ray_address, jobs, root, inputs, num_gpus) as executor:
+    with ray_executor(ray_address, jobs, results_root, inputs, num_gpus) as executor:
         yield executor, executor.capacity
