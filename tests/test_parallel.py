@@ -25,8 +25,11 @@ def ray():
     """The ray module, its functions of this test file sent to the workers by value (the workers cannot import it)."""
     ray = pytest.importorskip("ray")
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    yield ray
-    ray.shutdown()
+    with pytest.MonkeyPatch.context() as patch:
+        # No usage report to Ray's servers from a test run (CI reaches no network beyond the package registries).
+        patch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+        yield ray
+        ray.shutdown()
 
 
 @pytest.fixture
