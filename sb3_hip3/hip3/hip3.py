@@ -592,13 +592,13 @@ class HiP3:
         return [record for index in sorted(results) for record in results[index]]
 
     @contextlib.contextmanager
-    def _job_executor(self, n_jobs: int) -> Iterator[Executor]:
-        """The executor of ``n_jobs`` reference-vector jobs (see ``executor``); a Ray this made is shut down after."""
+    def _job_executor(self, n_vector_jobs: int) -> Iterator[Executor]:
+        """The executor of ``n_vector_jobs`` reference-vector jobs (see ``executor``); a Ray it started stops after."""
         if self.executor == "process":
             with process_executor(self.n_jobs) as executor:
                 yield executor
             return
-        num_gpus = 1.0 / n_jobs if get_device(self.device).type == "cuda" else 0.0
+        num_gpus = 1.0 / n_vector_jobs if get_device(self.device).type == "cuda" else 0.0
         address = os.environ.get("RAY_ADDRESS", "local")
         with ray_executor(address, self.n_jobs, os.path.abspath(self.run_dir), num_gpus=num_gpus) as executor:
             yield executor
