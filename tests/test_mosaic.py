@@ -3,12 +3,13 @@ import os
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.utils import polyak_update as sb3_polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic import mosaic as mosaic_module
-from sb3_hip3.mosaic.mosaic import alignment, ascent_weights, correction_weights
+from sb3_hip3.mosaic.mosaic import alignment, ascent_weights, correction_weights, polyak_update
 
 
 class NoUncertaintyEnv(OneStepTradeoffEnv):
@@ -129,7 +130,7 @@ def test_ascent_step_is_the_gradient_of_the_weighted_objectives(ascent_gram):
     weighted = float(expected_weights[0]) * f_r + float(expected_weights[1]) * f_u + entropy
     expected = th.autograd.grad(weighted, parameters, retain_graph=True)
 
-    beta, weights, terms, term_weights = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient)
+    beta, weights, terms, term_weights = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient, parameters)
     np.testing.assert_allclose(beta, expected_beta, atol=1e-8)
     np.testing.assert_allclose(weights, expected_weights, atol=1e-8)
     step = [sum(float(w) * term[i] for w, term in zip(term_weights, terms)) for i in range(len(parameters))]
@@ -154,7 +155,8 @@ def test_unit_ascent_scale_is_mgdas_direction_at_the_correction_stages_strength(
         ent_coef = th.exp(model.log_ent_coef.detach())
         (f_r, f_u), entropy, j_norm = model._policy_objectives(observations, actions, log_prob.reshape(-1, 1), ent_coef)
         _, psi_gradient = model._alignment_and_gradient(j_norm, th.as_tensor(model.reference_vector, dtype=th.float32))
-        steps[name] = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient)[1]
+        parameters = [p for p in model.actor.parameters() if p.requires_grad]
+        steps[name] = model._ascent_direction([f_r, f_u], entropy, actions, psi_gradient, parameters)[1]
     # The same direction in (grad G_r, grad G_u), rescaled so that |w_r| + |w_u| = 1 as in the correction stage.
     np.testing.assert_allclose(steps["unit"], steps["mgda"] / np.abs(steps["mgda"]).sum(), rtol=1e-6)
     assert np.abs(steps["unit"]).sum() == pytest.approx(1.0) and np.abs(steps["mgda"]).sum() < 1.0
@@ -183,6 +185,41 @@ def test_reference_vectors_give_policies_in_the_right_order(ascent_gram, ascent_
     # The critics agree with the closed form J = ((a + 1) / 2, exp(-(a + 1))) of the deterministic action.
     for a, j in ((a_optimist, j_optimist), (a_pessimist, j_pessimist)):
         np.testing.assert_allclose(j, [(a + 1) / 2, np.exp(-(a + 1))], atol=0.05)
+
+
+def test_both_critic_pairs_in_one_backward_pass_step_as_two_passes_would():
+    # Two runs of the same seed, one after the other: the same weights and optimizer states.
+    fused = make_mosaic().learn(200)
+    separate = make_mosaic().learn(200)
+    data = fused.replay_buffer.sample(64)
+    with th.no_grad():
+        next_actions, _ = fused.actor.action_log_prob(data.next_observations)
+    fused._critics_step(data, next_actions)
+    # As SAC steps its one pair: a backward pass and an optimizer step per pair, one pair after the other.
+    utilities = th.exp(-data.uncertainties / separate.kappa)
+    for critic, target, rewards in (
+        (separate.critic, separate.critic_target, data.rewards),
+        (separate.critic_u, separate.critic_u_target, utilities),
+    ):
+        loss = separate._critic_loss(critic, target, rewards, data, next_actions)
+        critic.optimizer.zero_grad()
+        loss.backward()
+        critic.optimizer.step()
+    for name, value in fused.policy.state_dict().items():
+        assert th.equal(value, separate.policy.state_dict()[name]), name
+
+
+def test_polyak_update_is_sb3s_bit_for_bit():
+    generator = th.Generator().manual_seed(0)
+    parameters = [th.randn(shape, generator=generator) for shape in ((32, 8), (32,), (1, 32))]
+    ours = [th.randn(p.shape, generator=generator) for p in parameters]
+    sb3s = [t.clone() for t in ours]
+    for _ in range(50):
+        polyak_update(parameters, ours, 0.005)
+        sb3_polyak_update(parameters, sb3s, 0.005)
+    assert all(th.equal(a, b) for a, b in zip(ours, sb3s))
+    with pytest.raises(ValueError, match="2 parameters for 3 target parameters"):
+        polyak_update(parameters[:2], ours, 0.005)
 
 
 @pytest.mark.parametrize("constraint_threshold", [1.0, -1.0])

@@ -12,7 +12,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.common.utils import get_parameters_by_name
 from stable_baselines3.sac import SAC
 from torch.nn import functional as F
 
@@ -93,6 +93,24 @@ def ascent_weights(gram: np.ndarray, psi_gradient: np.ndarray) -> tuple[np.ndarr
     chain = np.array([[1.0, 0.0], [0.0, 1.0], [psi_gradient[0], psi_gradient[1]]])
     beta = min_norm_weights_from_gram(chain @ gram @ chain.T)
     return beta, beta @ chain
+
+
+@th.no_grad()
+def polyak_update(parameters: Sequence[th.Tensor], target_parameters: Sequence[th.Tensor], tau: float) -> None:
+    """
+    SB3's ``polyak_update`` (``target <- (1 - tau) target + tau parameter``, the same two operations in the same
+    order, so bit for bit its result) as two ``torch._foreach`` calls over all tensors instead of two calls per tensor.
+
+    :param parameters: the online network's tensors.
+    :param target_parameters: the target network's tensors, in the same order and shapes.
+    :param tau: the step toward the online network, in [0, 1].
+    """
+    parameters, target_parameters = list(parameters), list(target_parameters)
+    if len(parameters) != len(target_parameters):
+        raise ValueError(f"{len(parameters)} parameters for {len(target_parameters)} target parameters")
+    if parameters:
+        th._foreach_mul_(target_parameters, 1.0 - tau)
+        th._foreach_add_(target_parameters, parameters, alpha=tau)
 
 
 class _SpacesOnlyEnv(gym.Env):
@@ -392,15 +410,15 @@ class MOSAIC(SAC):
         self.ent_coef_optimizer.step()
         return ent_coef, ent_coef_loss.item()
 
-    def _critic_step(
+    def _critic_loss(
         self,
         critic: Any,
         critic_target: Any,
         rewards: th.Tensor,
         data: MultiObjectiveReplayBufferSamples,
         next_actions: th.Tensor,
-    ) -> float:
-        """One TD step of a critic pair on its own reward (Alg. 2 lines 8-9); returns the loss."""
+    ) -> th.Tensor:
+        """The TD loss of a critic pair on its own reward (Alg. 2 lines 8-9), a differentiable scalar."""
         discounts = data.discounts if data.discounts is not None else self.gamma
         with th.no_grad():
             next_q, _ = th.min(th.cat(critic_target(data.next_observations, next_actions), dim=1), dim=1, keepdim=True)
@@ -408,10 +426,26 @@ class MOSAIC(SAC):
         current_q = critic(data.observations, data.actions)
         loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
         assert isinstance(loss, th.Tensor)
-        critic.optimizer.zero_grad()
-        loss.backward()
-        critic.optimizer.step()
-        return loss.item()
+        return loss
+
+    def _critics_step(self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor) -> tuple[float, float]:
+        """
+        One TD step of both critic pairs (Alg. 2 lines 8-11), ``Q_r`` on r_hat and ``Q_u`` on u_hat.
+
+        One backward pass for both losses: the pairs share no weight, so each receives exactly the gradient of its own
+        loss (bit for bit what two passes give), for one pass of autograd's fixed cost instead of two.
+
+        :return: the two losses.
+        """
+        utilities = th.exp(-data.uncertainties / self.kappa)
+        loss_r = self._critic_loss(self.critic, self.critic_target, data.rewards, data, next_actions)
+        loss_u = self._critic_loss(self.critic_u, self.critic_u_target, utilities, data, next_actions)
+        self.critic.optimizer.zero_grad()
+        self.critic_u.optimizer.zero_grad()
+        (loss_r + loss_u).backward()
+        self.critic.optimizer.step()
+        self.critic_u.optimizer.step()
+        return loss_r.item(), loss_u.item()
 
     def _policy_objectives(
         self, observations: th.Tensor, actions_pi: th.Tensor, log_prob: th.Tensor, ent_coef: th.Tensor
@@ -442,14 +476,18 @@ class MOSAIC(SAC):
         psi_gradient = th.autograd.grad(psi, j_norm)[0]
         return psi.item(), psi_gradient.cpu().numpy().astype(np.float64)
 
-    def _actor_gradients(self, objectives: Sequence[th.Tensor]) -> list[list[th.Tensor]]:
+    @staticmethod
+    def _actor_gradients(objectives: Sequence[th.Tensor], parameters: Sequence[th.Tensor]) -> list[list[th.Tensor]]:
         """
         Actor-parameter gradients of each scalar objective, one backward pass each.
 
         ``autograd.grad`` on the actor's parameters only: unlike ``loss.backward()`` (what SAC does), no critic
         weight gradient is computed, which would be thrown away.
+
+        :param objectives: scalar objectives, differentiable in the actor.
+        :param parameters: the actor's trainable parameters.
+        :return: per objective, one gradient tensor per parameter (zeros where it does not depend on one).
         """
-        parameters = [p for p in self.actor.parameters() if p.requires_grad]
         gradients = []
         for i, objective in enumerate(objectives):
             grads = th.autograd.grad(objective, parameters, retain_graph=i + 1 < len(objectives), allow_unused=True)
@@ -462,6 +500,7 @@ class MOSAIC(SAC):
         entropy_bonus: th.Tensor,
         actions_pi: th.Tensor,
         psi_gradient: np.ndarray,
+        parameters: Sequence[th.Tensor],
     ) -> tuple[np.ndarray, np.ndarray, list[list[th.Tensor]], list[float]]:
         """
         The ascent stage's step (Alg. 2 lines 17-19): MGDA's weights and the actor-parameter gradient of
@@ -471,10 +510,10 @@ class MOSAIC(SAC):
         :param entropy_bonus: H.
         :param actions_pi: the batch's reparameterised actions (batch, action_dim).
         :param psi_gradient: dPsi/dJ (2,).
+        :param parameters: the actor's trainable parameters.
         :return: ``beta`` (3,), the weights ``(w_r, w_u)``, and the step's gradient terms (each one tensor per actor
             parameter) with their weights.
         """
-        parameters = [p for p in self.actor.parameters() if p.requires_grad]
         if self.ascent_gram == "actions":
             action_gradients = [th.autograd.grad(g, actions_pi, retain_graph=True)[0] for g in objectives]
             flat = th.stack([g.reshape(-1) for g in action_gradients]).double()
@@ -484,7 +523,7 @@ class MOSAIC(SAC):
             # One pass through the actor for both terms: the weighted objectives enter through the actions only.
             grads = th.autograd.grad([actions_pi, entropy_bonus], parameters, grad_outputs=[combined, None], allow_unused=True)
             return beta, weights, [[th.zeros_like(p) if g is None else g for p, g in zip(parameters, grads)]], [1.0]
-        gradients = self._actor_gradients([*objectives, entropy_bonus])
+        gradients = self._actor_gradients([*objectives, entropy_bonus], parameters)
         flat = th.stack([th.cat([g.reshape(-1) for g in grads]) for grads in gradients[:2]]).double()
         beta, weights = ascent_weights((flat @ flat.T).cpu().numpy(), psi_gradient)
         weights = self._scale_ascent(weights)
@@ -497,9 +536,8 @@ class MOSAIC(SAC):
             return weights
         return weights / total
 
-    def _actor_step(self, gradients: list[list[th.Tensor]], weights: Sequence[float]) -> None:
-        """Ascend ``sum_k weights_k gradients_k`` with the actor's optimizer."""
-        parameters = [p for p in self.actor.parameters() if p.requires_grad]
+    def _actor_step(self, gradients: list[list[th.Tensor]], weights: Sequence[float], parameters: Sequence[th.Tensor]) -> None:
+        """Ascend ``sum_k weights_k gradients_k`` (one tensor per parameter in ``parameters``) with the actor's optimizer."""
         self.actor.optimizer.zero_grad()
         for i, parameter in enumerate(parameters):
             parameter.grad = -th.stack([float(w) * grads[i] for w, grads in zip(weights, gradients)]).sum(dim=0)
@@ -519,6 +557,10 @@ class MOSAIC(SAC):
         }
         logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
         actor_objective: th.Tensor
+        # Listed once per call, not walked through the modules at every step.
+        actor_parameters = [p for p in self.actor.parameters() if p.requires_grad]
+        critic_parameters = [*self.critic.parameters(), *self.critic_u.parameters()]
+        critic_target_parameters = [*self.critic_target.parameters(), *self.critic_u_target.parameters()]
 
         for gradient_step in range(gradient_steps):
             data: MultiObjectiveReplayBufferSamples = self.replay_buffer.sample(  # type: ignore[assignment]
@@ -538,9 +580,9 @@ class MOSAIC(SAC):
             # Critics of r_hat and u_hat (lines 8-11).
             with th.no_grad():
                 next_actions, _ = self.actor.action_log_prob(data.next_observations)
-            utilities = th.exp(-data.uncertainties / self.kappa)
-            logs["critic_loss"].append(self._critic_step(self.critic, self.critic_target, data.rewards, data, next_actions))
-            logs["critic_u_loss"].append(self._critic_step(self.critic_u, self.critic_u_target, utilities, data, next_actions))
+            critic_loss, critic_u_loss = self._critics_step(data, next_actions)
+            logs["critic_loss"].append(critic_loss)
+            logs["critic_u_loss"].append(critic_u_loss)
 
             # Objectives J = (J_r, J_u) on the batch, normalized, and the constraint Psi(J, v) with dPsi/dJ.
             (g_r, g_u), entropy_bonus, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
@@ -552,15 +594,15 @@ class MOSAIC(SAC):
                 stage, weights = CORRECTION, correction_weights(objectives, self.reference_vector)
                 beta = np.append(weights, 0.0)
                 actor_objective = (g_r if weights[0] == 1.0 else g_u) + entropy_bonus
-                self._actor_step(self._actor_gradients([actor_objective]), [1.0])
+                self._actor_step(self._actor_gradients([actor_objective], actor_parameters), [1.0], actor_parameters)
             else:
                 # Ascent stage (lines 17-19): MGDA over (J_r, J_u, Psi) with grad Psi by the chain rule, plus SAC's
                 # entropy bonus with weight one (it regularises the step; it is not one of the objectives).
                 stage = ASCENT
                 beta, weights, terms, term_weights = self._ascent_direction(
-                    [g_r, g_u], entropy_bonus, actions_pi, psi_gradient
+                    [g_r, g_u], entropy_bonus, actions_pi, psi_gradient, actor_parameters
                 )
-                self._actor_step(terms, term_weights)
+                self._actor_step(terms, term_weights, actor_parameters)
                 actor_objective = float(weights[0]) * g_r + float(weights[1]) * g_u + entropy_bonus
             actor_loss = -actor_objective
 
@@ -573,8 +615,7 @@ class MOSAIC(SAC):
             logs["actor_loss"].append(float(actor_loss.item()))
 
             if gradient_step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.critic_u.parameters(), self.critic_u_target.parameters(), self.tau)
+                polyak_update(critic_parameters, critic_target_parameters, self.tau)
                 polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
                 polyak_update(self.batch_norm_stats_u, self.batch_norm_stats_u_target, 1.0)
 
