@@ -48,6 +48,9 @@ paper: &paper
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0
+  # Not a setting of the paper, how it is computed: 'process' trains each reference vector alone, 'batched' all of
+  # them in one process as one batched network (sb3_hip3.mosaic.lockstep; benchmarks/results/pool.md).
+  pool_trainer: 'process'
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.

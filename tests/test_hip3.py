@@ -21,6 +21,7 @@ from sb3_hip3.common.pareto import non_dominated_mask
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3, ParetoPool
 from sb3_hip3.hip3 import hip3 as hip3_module
+from sb3_hip3.hip3 import offline as offline_module
 from sb3_hip3.hip3.finetune import (
     BehaviourAnchor,
     ConservativePenalty,
@@ -33,6 +34,7 @@ from sb3_hip3.hip3.finetune import (
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import read_progress
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
 
 
 @pytest.fixture(scope="module")
@@ -154,10 +156,76 @@ def test_interrupted_offline_run_resumes_without_redoing_snapshots(tmp_path, hop
 
     monkeypatch.setattr(MOSAIC, "learn", counting_learn)
     hip3 = HiP3("Hopper-v4", run_dir=run_dir, **TINY_HIP3).learn_offline(hopper_dataset)
-    # 1 block left of job 0, all 4 of job 1: the finished snapshot was not redone.
-    assert calls_after["n"] == 5
+    # Job 0's buffer refill and its 1 block left, all 4 blocks of job 1: the finished snapshot was not redone.
+    assert calls_after["n"] == 6
     assert os.stat(snapshot).st_mtime_ns == stamp
     assert len(hip3.pool) == 4
+    # The refill is outside the block's budget: the resumed block trained as many updates as an uninterrupted one.
+    uninterrupted = HiP3("Hopper-v4", run_dir=str(tmp_path / "whole"), **TINY_HIP3).learn_offline(hopper_dataset)
+    assert {e.name: e.step for e in hip3.pool} == {e.name: e.step for e in uninterrupted.pool}
+
+
+def test_batched_pool_trainer_builds_the_pool_in_lockstep(offline_hip3, tmp_path, hopper_dataset):
+    hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path / "run"), pool_trainer="batched", **TINY_HIP3)
+    hip3.learn_offline(hopper_dataset)
+    # The same snapshots of the same vectors and steps as each vector trained alone, each a MOSAIC zip.
+    entries = {entry.name: entry for entry in hip3.pool}
+    assert entries.keys() == {entry.name for entry in offline_hip3.pool}
+    for entry in offline_hip3.pool:
+        np.testing.assert_allclose(entries[entry.name].reference_vector, entry.reference_vector)
+        assert entries[entry.name].step == entry.step
+    assert np.isfinite(hip3.pool.objectives).all()
+    path = os.path.join(hip3.run_dir, "offline", "ref1", "snapshots", "ref1-minus-0.zip")
+    assert isinstance(MOSAIC.load(path), MOSAIC)
+    # Trained together, the vectors still trained apart: the two policies differ.
+    observations = hopper_dataset.observations[:32]
+    actions = [
+        entries[f"ref{i}-minus-0"].load_model(device="cpu").predict(observations, deterministic=True)[0] for i in (0, 1)
+    ]
+    assert not np.allclose(actions[0], actions[1])
+
+
+def test_an_interrupted_lockstep_run_levels_its_jobs_and_resumes(offline_hip3, tmp_path, hopper_dataset, monkeypatch):
+    run_dir = str(tmp_path / "run")
+    finish = offline_module._OpenJob.finish_block
+    calls = {"n": 0}
+
+    def finish_then_crash(self, block):
+        calls["n"] += 1
+        if calls["n"] == 6:  # block 2 (v+) of job 1, after job 0 committed its own
+            raise KeyboardInterrupt("simulated interruption")
+        return finish(self, block)
+
+    monkeypatch.setattr(offline_module._OpenJob, "finish_block", finish_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        HiP3("Hopper-v4", run_dir=run_dir, pool_trainer="batched", **TINY_HIP3).learn_offline(hopper_dataset)
+    done = [read_progress(os.path.join(run_dir, "offline", f"ref{i}"))["blocks_done"] for i in (0, 1)]
+    assert done == [3, 2]
+    snapshot = os.path.join(run_dir, "offline", "ref0", "snapshots", "ref0-plus-0.zip")
+    stamp = os.stat(snapshot).st_mtime_ns
+
+    monkeypatch.setattr(offline_module._OpenJob, "finish_block", finish)
+    lockstep_blocks = {"n": 0}
+    lockstep_learn = LockstepMOSAIC.learn
+
+    def counting_learn(self, *args, **kwargs):
+        lockstep_blocks["n"] += 1
+        return lockstep_learn(self, *args, **kwargs)
+
+    monkeypatch.setattr(LockstepMOSAIC, "learn", counting_learn)
+    hip3 = HiP3("Hopper-v4", run_dir=run_dir, pool_trainer="batched", **TINY_HIP3).learn_offline(hopper_dataset)
+    # Job 1 caught up its v+ block alone, then both trained their v- block together; nothing finished was redone.
+    assert lockstep_blocks["n"] == 1
+    assert os.stat(snapshot).st_mtime_ns == stamp
+    # Each resumed job refilled its buffer outside its budget: every snapshot at the uninterrupted run's update count.
+    assert {e.name: e.step for e in hip3.pool} == {e.name: e.step for e in offline_hip3.pool}
+
+
+def test_pool_trainer_is_checked(tmp_path):
+    with pytest.raises(ValueError, match="pool_trainer must be one of"):
+        HiP3("Hopper-v4", run_dir=str(tmp_path), pool_trainer="threads")
+    with pytest.raises(ValueError, match="executor='process'"):
+        HiP3("Hopper-v4", run_dir=str(tmp_path), pool_trainer="batched", executor="ray")
 
 
 def test_reusing_a_run_dir_with_other_settings_is_refused(tmp_path, hopper_dataset):

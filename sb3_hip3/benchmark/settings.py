@@ -65,6 +65,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "bandit_horizon": 1,
     "warm_start_bandit": False,
     "bc_steps": 0,
+    "pool_trainer": "process",
 }
 
 #: Raised when a change alters what an opt-in setting computes away from its neutral value: the jobs that set it

@@ -37,7 +37,14 @@ from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedRe
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
 from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn, held_choice_returns
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
-from sb3_hip3.hip3.offline import ReferenceVectorJob, job_to_dict, read_progress, run_reference_vector_job, same_job
+from sb3_hip3.hip3.offline import (
+    ReferenceVectorJob,
+    job_to_dict,
+    read_progress,
+    run_reference_vector_job,
+    run_reference_vector_jobs_in_lockstep,
+    same_job,
+)
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
 from sb3_hip3.hip3.scale import dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
@@ -48,6 +55,8 @@ OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
 #: What the arms maximize online (see HiP3's ``online_objective``).
 ONLINE_OBJECTIVES = ("tradeoff", "reward")
+#: How the offline stage trains its reference vectors (see ``HiP3``'s pool_trainer).
+POOL_TRAINERS = ("process", "batched")
 #: HiP3's constructor arguments that only :meth:`HiP3.finetune` reads (Alg. 1 lines 13-27: top-K, bandit, online Dyna
 #: and SAC, the evaluations): two HiP3s that differ in these build the same pool. Next to the constructor, so that a new
 #: argument is placed here or not where it is added.
@@ -212,6 +221,11 @@ class HiP3:
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
         starts its policies from behaviour cloning too), on top of the offline budget.
+    :param pool_trainer: how the reference-vector jobs train: ``"process"``, each MOSAIC alone (in its own process
+        with ``n_jobs > 1``, or as a Ray task); ``"batched"``, all of them in this process, in lockstep, as one
+        batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads): each vector
+        keeps its own env, buffer, stage, temperature and optimizer state, and its snapshots are the same MOSAIC zips.
+        The same algorithm either way, not the same random draws (so not the same pool bit for bit).
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -269,6 +283,7 @@ class HiP3:
         bandit_horizon: int = 1,
         warm_start_bandit: bool = False,
         bc_steps: int = 0,
+        pool_trainer: str = "process",
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -300,6 +315,10 @@ class HiP3:
         check_executor(executor)
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
+        if pool_trainer not in POOL_TRAINERS:
+            raise ValueError(f"pool_trainer must be one of {POOL_TRAINERS}, got {pool_trainer!r}")
+        if pool_trainer == "batched" and executor != "process":
+            raise ValueError("pool_trainer='batched' trains every reference vector in this process: use executor='process'")
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -335,6 +354,7 @@ class HiP3:
         self.keep_pool_policies, self.bandit_horizon = keep_pool_policies, bandit_horizon
         self.warm_start_bandit = warm_start_bandit
         self.bc_steps = bc_steps
+        self.pool_trainer = pool_trainer
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -574,6 +594,12 @@ class HiP3:
             return sum(read_progress(job.job_dir)["blocks_done"] for job in jobs)
 
         bar.update(blocks_done())
+        if self.pool_trainer == "batched":
+            records = run_reference_vector_jobs_in_lockstep(
+                jobs, n_threads=self.n_jobs, on_block=lambda: bar.update(blocks_done() - bar.n)
+            )
+            bar.close()
+            return records
         if self.n_jobs == 1 and self.executor == "process":
             records = []
             for job in jobs:

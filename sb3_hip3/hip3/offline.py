@@ -7,14 +7,15 @@ continuing throughout (warm start). After every neighbourhood block the policy i
 ``<job_dir>/snapshots/`` together with its (J_r, J_u) measured by model rollouts (line 12). After every block the
 job writes a checkpoint and ``progress.json``, which names the checkpoint, so that one atomic write commits a block:
 a job started again resumes after its last finished block, and no finished block or snapshot is ever redone. The
-MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resumed job refills it for
-``learning_starts`` steps before training again.
+MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resumed job refills it with
+``learning_starts`` steps before its next block, which then trains as many updates as without the stop.
 """
 
 import copy
 import inspect
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -29,6 +30,7 @@ from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
 
 PROGRESS_FILE = "progress.json"
 
@@ -108,62 +110,133 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         step (MOSAIC gradient steps) and phase.
     """
     th.set_num_threads(job.n_threads)
-    os.makedirs(os.path.join(job.job_dir, "snapshots"), exist_ok=True)
-    plan = job.plan()
     progress = read_progress(job.job_dir)
-    if progress["blocks_done"] >= len(plan):
+    if progress["blocks_done"] >= len(job.plan()):
         # Finished: nothing to load, and the job's logs stay as they are (SB3's CSV logger would truncate them).
         return _records(job, progress)
-    ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
-    start_states = np.load(job.start_states_path)
-    seed = job.seed
-    env = ModelEnvVecEnv(
-        ensemble, start_states, env_id=job.env_id, horizon=job.rollout_length, n_envs=job.rollout_batch_size, seed=seed
-    )
-    eval_env = ModelEnvVecEnv(
-        ensemble,
-        start_states,
-        env_id=job.env_id,
-        horizon=job.model_eval_horizon,
-        n_envs=job.n_model_eval_rollouts,
-        seed=None if seed is None else seed + 1,
-    )
-    algorithm = job.algorithm
-    env.reward_fn = job.reward_fn
-    # A copy: SB3 writes into the policy_kwargs it is given, and the job's own arguments must stay as recorded.
-    kwargs = copy.deepcopy(job.mosaic_kwargs)
-    if issubclass(algorithm, MOSAIC):
-        kwargs["reference_vector"] = job.reference_vector
-    else:
-        # The job's settings are MOSAIC's (kappa also scores every snapshot's J_u): another learner takes those its
-        # constructor's signature names.
-        accepted = inspect.signature(algorithm.__init__).parameters
-        kwargs = {key: value for key, value in kwargs.items() if key in accepted}
-    if progress["blocks_done"] > 0:
-        model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
-        # The replay buffer is not checkpointed: collect learning_starts fresh model steps before training again.
-        model.learning_starts = model.num_timesteps + job.mosaic_kwargs.get("learning_starts", 100)
-    else:
-        model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
-    model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
-    if progress["blocks_done"] == 0 and job.bc_steps > 0:
-        _clone_behaviour(model, job, start_states)
+    run = _OpenJob(job, progress)
+    for block in range(progress["blocks_done"], len(job.plan())):
+        run.start_block(block)
+        run.model.learn(run.block_timesteps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+        run.finish_block(block)
+    return _records(job, progress)
 
-    for block in range(progress["blocks_done"], len(plan)):
-        phase, j, vector = plan[block]
-        if isinstance(model, MOSAIC):
-            model.reference_vector = np.asarray(vector, dtype=np.float64)
-        # SB3 would dump its logs every few (here very short) model episodes: dump once per block instead.
-        steps = job.block_steps * job.rollout_batch_size
-        model.learn(steps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+
+def run_reference_vector_jobs_in_lockstep(
+    jobs: list[ReferenceVectorJob], n_threads: int = 1, on_block: Callable[[], None] | None = None
+) -> list[dict[str, Any]]:
+    """
+    Run (or resume) MOSAIC jobs of the same plan together: block by block, every job's policy trained by one
+    :class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC` (one batched network, each job keeping its own env, buffer,
+    reference vector and stage), every job's block committed as :func:`run_reference_vector_job` commits it.
+
+    Jobs an interruption left a block behind the others first catch up alone, so the lockstep always starts from
+    jobs at the same block (and the same optimizer step).
+
+    :param jobs: jobs of one plan (blocks and their steps), MOSAIC learners.
+    :param n_threads: torch threads of this process (the batched network is one process's work).
+    :param on_block: called after every committed block (a progress bar's update).
+    :return: every job's snapshot records, job after job.
+    """
+    if any(not issubclass(job.algorithm, MOSAIC) for job in jobs):
+        raise ValueError("only MOSAIC jobs train in lockstep; run the others with run_reference_vector_job")
+    plans = {(len(job.plan()), job.block_steps * job.rollout_batch_size) for job in jobs}
+    if len(plans) > 1:
+        raise ValueError(f"lockstep jobs need one plan (blocks, steps per block), got {sorted(plans)}")
+    th.set_num_threads(n_threads)
+    progresses = [read_progress(job.job_dir) for job in jobs]
+    ahead = max(progress["blocks_done"] for progress in progresses)
+    if ahead < len(jobs[0].plan()):
+        runs = [_OpenJob(job, progress) for job, progress in zip(jobs, progresses)]
+        for run, progress in zip(runs, progresses):
+            for block in range(progress["blocks_done"], ahead):
+                run.start_block(block)
+                run.model.learn(run.block_timesteps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+                run.finish_block(block)
+                if on_block is not None:
+                    on_block()
+        for block in range(ahead, len(jobs[0].plan())):
+            for run in runs:
+                run.start_block(block)
+            LockstepMOSAIC([run.model for run in runs]).learn(runs[0].block_timesteps, reset_num_timesteps=False)  # type: ignore[misc]
+            for run in runs:
+                run.finish_block(block)
+            if on_block is not None:
+                on_block()
+    return [record for job, progress in zip(jobs, progresses) for record in _records(job, progress)]
+
+
+class _OpenJob:
+    """
+    A job's model, envs and progress, ready to train its next block; ``finish_block`` commits one.
+
+    :param job: the job.
+    :param progress: its progress (:func:`read_progress`), updated in place as blocks finish.
+    """
+
+    def __init__(self, job: ReferenceVectorJob, progress: dict[str, Any]) -> None:
+        self.job, self.progress = job, progress
+        os.makedirs(os.path.join(job.job_dir, "snapshots"), exist_ok=True)
+        ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
+        start_states = np.load(job.start_states_path)
+        seed = job.seed
+        env = ModelEnvVecEnv(
+            ensemble, start_states, env_id=job.env_id, horizon=job.rollout_length, n_envs=job.rollout_batch_size, seed=seed
+        )
+        self.eval_env = ModelEnvVecEnv(
+            ensemble,
+            start_states,
+            env_id=job.env_id,
+            horizon=job.model_eval_horizon,
+            n_envs=job.n_model_eval_rollouts,
+            seed=None if seed is None else seed + 1,
+        )
+        algorithm = job.algorithm
+        env.reward_fn = job.reward_fn
+        # A copy: SB3 writes into the policy_kwargs it is given, and the job's own arguments must stay as recorded.
+        kwargs = copy.deepcopy(job.mosaic_kwargs)
+        if issubclass(algorithm, MOSAIC):
+            kwargs["reference_vector"] = job.reference_vector
+        else:
+            # The job's settings are MOSAIC's (kappa also scores every snapshot's J_u): another learner takes those its
+            # constructor's signature names.
+            accepted = inspect.signature(algorithm.__init__).parameters
+            kwargs = {key: value for key, value in kwargs.items() if key in accepted}
+        if progress["blocks_done"] > 0:
+            self.model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
+        else:
+            self.model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
+        self.model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
+        if progress["blocks_done"] == 0 and job.bc_steps > 0:
+            _clone_behaviour(self.model, job, start_states)
+        if progress["blocks_done"] > 0:
+            # The replay buffer is not checkpointed: refill it with learning_starts fresh model steps, outside the
+            # next block's budget, so that a resumed block trains as many updates as an uninterrupted one (and jobs
+            # resumed at different blocks stand at the same update count, as lockstep training needs).
+            refill = job.mosaic_kwargs.get("learning_starts", 100)
+            self.model.learning_starts = self.model.num_timesteps + refill
+            self.model.learn(refill, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+        self.block_timesteps = job.block_steps * job.rollout_batch_size
+
+    def start_block(self, block: int) -> None:
+        """Point the model at the block's reference vector."""
+        _, _, vector = self.job.plan()[block]
+        if isinstance(self.model, MOSAIC):
+            self.model.reference_vector = np.asarray(vector, dtype=np.float64)
+
+    def finish_block(self, block: int) -> None:
+        """Dump the block's logs, snapshot a neighbourhood block (line 12) and commit the block."""
+        job, model, progress = self.job, self.model, self.progress
+        phase, j, vector = job.plan()[block]
+        # SB3 would dump its logs every few (here very short) model episodes: once per block instead.
         model.dump_logs()
         if phase != "global":
             name = f"ref{job.index}-{phase}-{j}"
             save_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
             # The same start states and model noise for every snapshot (common random numbers): differences in
             # (J_r, J_u) come from the policies, not from the draw.
-            eval_env.seed(None if seed is None else seed + 1)
-            objectives = model_rollout_objectives(model, eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
+            self.eval_env.seed(None if job.seed is None else job.seed + 1)
+            objectives = model_rollout_objectives(model, self.eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
             progress["snapshots"].append(
                 {
                     "name": name,
@@ -184,7 +257,6 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         write_text_atomically(os.path.join(job.job_dir, PROGRESS_FILE), json.dumps(progress, indent=2))
         if previous is not None:
             os.remove(os.path.join(job.job_dir, previous))
-    return _records(job, progress)
 
 
 def _clone_behaviour(model: SAC, job: ReferenceVectorJob, observations: np.ndarray) -> None:

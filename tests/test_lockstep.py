@@ -1,0 +1,138 @@
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
+from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
+
+
+def make_mosaic(reference_vector=(0.5, 0.5), **kwargs) -> MOSAIC:
+    kwargs = {
+        "gamma": 0.0,
+        "reward_bounds": (-1.0, 1.0),
+        "utility_bounds": (0.0, 1.0),
+        "horizon": 1.0,
+        "learning_starts": 64,
+        "batch_size": 64,
+        "ent_coef": "auto_0.1",
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "seed": 0,
+        "device": "cpu",
+        **kwargs,
+    }
+    return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
+
+
+def state(model: MOSAIC) -> dict[str, th.Tensor]:
+    """Everything a gradient step changes: weights, targets, temperature and every Adam moment."""
+    tensors = {f"policy.{k}": v for k, v in model.policy.state_dict().items()}
+    tensors["log_ent_coef"] = model.log_ent_coef.detach()
+    for name in ("actor", "critic", "critic_u"):
+        optimizer = getattr(model, name).optimizer
+        for j, parameter in enumerate(p for group in optimizer.param_groups for p in group["params"]):
+            for key, value in optimizer.state[parameter].items():
+                tensors[f"{name}.optimizer.{j}.{key}"] = value
+    return tensors
+
+
+def assert_same_state(got: MOSAIC, want: MOSAIC, atol: float = 1e-6) -> None:
+    got_state, want_state = state(got), state(want)
+    assert got_state.keys() == want_state.keys()
+    for name, value in want_state.items():
+        th.testing.assert_close(got_state[name], value, rtol=1e-5, atol=atol, msg=name)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"constraint_threshold": -1.0},
+        {"constraint_threshold": -1.0, "ascent_gram": "actions"},
+        {"constraint_threshold": -1.0, "ascent_scale": "unit"},
+        {"constraint_threshold": 1.01},
+        {"reference_vector": (0.9, 0.1), "max_ent_coef": 0.05},
+    ],
+)
+def test_a_learner_alone_steps_as_mosaic_does(kwargs):
+    alone = make_mosaic(**kwargs).learn(200)
+    lockstep = make_mosaic(**kwargs).learn(200)
+    # The same draws in the same order: batch indices from NumPy, then the policy's and the next actions' noise.
+    np.random.seed(3)
+    th.manual_seed(3)
+    alone.train(gradient_steps=30, batch_size=64)
+    np.random.seed(3)
+    th.manual_seed(3)
+    trainer = LockstepMOSAIC([lockstep])
+    trainer.train(30)
+    trainer.write_to_learners()
+    assert_same_state(lockstep, alone)
+    assert lockstep._n_updates == alone._n_updates
+    assert lockstep.logger.name_to_value["train/stage"] == pytest.approx(alone.logger.name_to_value["train/stage"])
+
+
+@pytest.mark.parametrize("ascent_gram", ["parameters", "actions"])
+def test_learners_in_lockstep_step_as_each_would_alone(monkeypatch, ascent_gram):
+    """Two learners in other stages share one network and step exactly as each does in a lockstep of its own."""
+    settings = [
+        {"reference_vector": (0.9, 0.1), "ascent_gram": ascent_gram},
+        {"reference_vector": (0.2, 0.8), "constraint_threshold": -1.0, "ascent_gram": ascent_gram},
+    ]
+    batches = []
+    for kwargs in settings:
+        model = make_mosaic(**kwargs).learn(200)
+        batches.append([model.replay_buffer.sample(64) for _ in range(5)])
+
+    def learners():
+        models = [make_mosaic(**kwargs).learn(200) for kwargs in settings]
+        for model, draws in zip(models, batches):
+            iterator = iter(draws)
+            model.replay_buffer.sample = lambda *args, _it=iterator, **kw: next(_it)
+        return models
+
+    # No exploration noise, so that the draws cannot differ with the number of learners.
+    monkeypatch.setattr(LockstepMOSAIC, "_standard_normal", lambda self, shape: th.zeros(shape))
+    together = learners()
+    trainer = LockstepMOSAIC(together)
+    trainer.train(5)
+    trainer.write_to_learners()
+    stages = [model.logger.name_to_value["train/stage"] for model in together]
+    assert stages[0] != stages[1]
+    for i, model in enumerate(learners()):
+        single = LockstepMOSAIC([model])
+        single.train(5)
+        single.write_to_learners()
+        assert_same_state(together[i], model, atol=1e-7)
+
+
+def test_learn_saves_each_learner_as_a_mosaic_that_acts_and_trains_on(tmp_path):
+    learners = [make_mosaic(reference_vector=v) for v in ((0.9, 0.1), (0.1, 0.9))]
+    LockstepMOSAIC(learners).learn(600)
+    assert all(learner.num_timesteps == 600 and learner._n_updates == 600 - 64 for learner in learners)
+    observations = np.random.default_rng(0).uniform(-1, 1, (16, 1)).astype(np.float32)
+    # The pessimistic vector's policy acts lower (its u_hat falls with the action) than the optimistic one's.
+    means = [learner.predict(observations, deterministic=True)[0].mean() for learner in learners]
+    assert means[0] > means[1]
+    for i, learner in enumerate(learners):
+        learner.save(tmp_path / f"learner{i}.zip")
+        loaded = MOSAIC.load(tmp_path / f"learner{i}.zip", env=OneStepTradeoffEnv())
+        np.testing.assert_array_equal(
+            loaded.predict(observations, deterministic=True)[0], learner.predict(observations, deterministic=True)[0]
+        )
+        loaded.learn(100, reset_num_timesteps=False)
+    # Back in a lockstep after training alone: the Adam states the learners hold are what it starts from.
+    LockstepMOSAIC(learners).learn(100, reset_num_timesteps=False)
+    assert all(learner.num_timesteps == 700 for learner in learners)
+
+
+def test_learners_that_cannot_share_a_network_are_refused():
+    with pytest.raises(ValueError, match="batch_size"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(batch_size=32)])
+    with pytest.raises(ValueError, match="other shapes"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(policy_kwargs={"net_arch": [16, 16]})])
+    with pytest.raises(ValueError, match="temperature"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(ent_coef=0.1)])
+    trained = make_mosaic().learn(100)
+    with pytest.raises(ValueError, match="different optimizer steps"):
+        LockstepMOSAIC([make_mosaic(), trained])
+    with pytest.raises(ValueError, match="at least one"):
+        LockstepMOSAIC([])
