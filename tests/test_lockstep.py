@@ -129,6 +129,8 @@ def test_learners_that_cannot_share_a_network_are_refused():
         LockstepMOSAIC([make_mosaic(), make_mosaic(batch_size=32)])
     with pytest.raises(ValueError, match="other shapes"):
         LockstepMOSAIC([make_mosaic(), make_mosaic(policy_kwargs={"net_arch": [16, 16]})])
+    with pytest.raises(ValueError, match="Adam with the same optimizer_kwargs"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(policy_kwargs={"net_arch": [32, 32], "optimizer_class": th.optim.SGD})])
     with pytest.raises(ValueError, match="temperature"):
         LockstepMOSAIC([make_mosaic(), make_mosaic(ent_coef=0.1)])
     trained = make_mosaic().learn(100)

@@ -116,9 +116,7 @@ def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
         return _records(job, progress)
     run = _OpenJob(job, progress)
     for block in range(progress["blocks_done"], len(job.plan())):
-        run.start_block(block)
-        run.model.learn(run.block_timesteps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
-        run.finish_block(block)
+        run.train_block_alone(block)
     return _records(job, progress)
 
 
@@ -143,26 +141,28 @@ def run_reference_vector_jobs_in_lockstep(
     plans = {(len(job.plan()), job.block_steps * job.rollout_batch_size) for job in jobs}
     if len(plans) > 1:
         raise ValueError(f"lockstep jobs need one plan (blocks, steps per block), got {sorted(plans)}")
-    th.set_num_threads(n_threads)
     progresses = [read_progress(job.job_dir) for job in jobs]
-    ahead = max(progress["blocks_done"] for progress in progresses)
-    if ahead < len(jobs[0].plan()):
-        runs = [_OpenJob(job, progress) for job, progress in zip(jobs, progresses)]
-        for run, progress in zip(runs, progresses):
-            for block in range(progress["blocks_done"], ahead):
-                run.start_block(block)
-                run.model.learn(run.block_timesteps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
-                run.finish_block(block)
+    threads = th.get_num_threads()
+    th.set_num_threads(n_threads)
+    try:
+        ahead = max(progress["blocks_done"] for progress in progresses)
+        if ahead < len(jobs[0].plan()):
+            runs = [_OpenJob(job, progress) for job, progress in zip(jobs, progresses)]
+            for run, progress in zip(runs, progresses):
+                for block in range(progress["blocks_done"], ahead):
+                    run.train_block_alone(block)
+                    if on_block is not None:
+                        on_block()
+            for block in range(ahead, len(jobs[0].plan())):
+                for run in runs:
+                    run.start_block(block)
+                LockstepMOSAIC([run.model for run in runs]).learn(runs[0].block_timesteps, reset_num_timesteps=False)  # type: ignore[misc]
+                for run in runs:
+                    run.finish_block(block)
                 if on_block is not None:
                     on_block()
-        for block in range(ahead, len(jobs[0].plan())):
-            for run in runs:
-                run.start_block(block)
-            LockstepMOSAIC([run.model for run in runs]).learn(runs[0].block_timesteps, reset_num_timesteps=False)  # type: ignore[misc]
-            for run in runs:
-                run.finish_block(block)
-            if on_block is not None:
-                on_block()
+    finally:
+        th.set_num_threads(threads)
     return [record for job, progress in zip(jobs, progresses) for record in _records(job, progress)]
 
 
@@ -223,6 +223,12 @@ class _OpenJob:
         _, _, vector = self.job.plan()[block]
         if isinstance(self.model, MOSAIC):
             self.model.reference_vector = np.asarray(vector, dtype=np.float64)
+
+    def train_block_alone(self, block: int) -> None:
+        """Train and commit one block with the job's own ``learn``."""
+        self.start_block(block)
+        self.model.learn(self.block_timesteps, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
+        self.finish_block(block)
 
     def finish_block(self, block: int) -> None:
         """Dump the block's logs, snapshot a neighbourhood block (line 12) and commit the block."""

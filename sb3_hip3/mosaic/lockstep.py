@@ -4,8 +4,10 @@ Several MOSAIC learners trained in lockstep: one batched network for all their a
 Each learner stays a :class:`~sb3_hip3.mosaic.MOSAIC` with its own env, replay buffer, reference vector, stage,
 temperature, objective scale, logger and optimizer state: SB3 collects its rollouts and saves it as always. Only the
 gradient step is shared: the learners' weights live, while they train, stacked on a leading learner axis, and one
-forward and backward pass updates them all. On a CPU at 128 units a MOSAIC update is mostly fixed cost (Python,
-autograd, optimizer calls; ``benchmarks/results/update.md``): n learners in one network pay it once.
+forward and backward pass updates them all. The fixed cost of an update (Python, autograd and optimizer calls) is paid
+once for n learners and the products run as batched matrix products; the products themselves cost what they cost:
+measured on 2 CPU cores, 0.75x the per-vector pool's time per learner update at 128 units, 0.86-0.98x at 256
+(``benchmarks/results/pool.md``).
 """
 
 import math
@@ -77,13 +79,13 @@ class LockstepMOSAIC:
     stages, MGDA weights and temperature steps; see its docstring), reading each learner's own replay buffer, reference
     vector, constraint threshold, similarity and objective scale. ``learn(total_timesteps)`` runs SB3's off-policy
     loop for each learner in turn, one rollout each, then one batched ``train``. ``write_to_learners()`` copies the
-    weights, temperatures and Adam states back into the learners, so that each one saves, loads and trains on by
-    itself exactly as if it had been trained alone (``learn`` calls it at its end).
+    weights, temperatures and Adam states back into the learners, so that each one then saves, loads and trains on
+    by itself (``learn`` calls it at its end).
 
     The learners must share what the batched network is: architecture (an ``MlpPolicy`` on a flat Box observation,
-    no gSDE, no shared features extractor), batch size, learning rate, gamma, tau, target update interval, kappa and
-    whether the temperature is learned; and they must stand at the same number of optimizer steps (all new, or all
-    loaded from checkpoints of the same step). A clear error names what differs.
+    no gSDE, no shared features extractor), Adam and its settings, batch size, learning rate, gamma, tau, target
+    update interval, kappa and whether the temperature is learned; and they must stand at the same number of
+    optimizer steps (all new, or all loaded from checkpoints of the same step). A clear error names what differs.
 
     :param learners: the MOSAIC models, each with its env (and its logger) set.
     """
@@ -144,6 +146,9 @@ class LockstepMOSAIC:
                         f"learner {i}'s {name} is {getattr(learner, name)!r}, learner 0's {getattr(first, name)!r}: "
                         "lockstep learners must share it"
                     )
+            if policy.optimizer_class is not th.optim.Adam or policy.optimizer_kwargs != first.policy.optimizer_kwargs:
+                # Stacking is exact for Adam, whose step is elementwise; its state is what is stacked and written back.
+                raise ValueError(f"learner {i}: lockstep learners need Adam with the same optimizer_kwargs")
             if (learner.log_ent_coef is None) != (first.log_ent_coef is None):
                 raise ValueError(f"learner {i}: either every learner tunes its temperature or none does")
             shapes = [tuple(layer.weight.shape) for layer in self._actor_layers(learner)]
@@ -540,12 +545,7 @@ class LockstepMOSAIC:
 
     def write_actors(self) -> None:
         """Every learner's actor as the batched network holds it (what its next rollout acts with)."""
-        for i, learner in enumerate(self.learners):
-            layers = self._actor_layers(learner)
-            with th.no_grad():
-                for k, layer in enumerate(layers):
-                    layer.weight.copy_(self.actor.weights[k][i].T)
-                    layer.bias.copy_(self.actor.biases[k][i, 0])
+        self.actor.write_to([self._actor_layers(learner) for learner in self.learners])
 
     def write_to_learners(self) -> None:
         """Weights, targets, temperatures and Adam states back into each learner (it then saves and trains alone)."""
