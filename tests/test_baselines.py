@@ -289,7 +289,9 @@ def test_mbpo_load_keeps_the_fitted_normalizer_for_the_next_fit(tmp_path):
     torch.testing.assert_close(loaded.ensemble.input_mean, mean)
 
 
-def test_ls_pool_refuses_the_tradeoff_online_objective():
+def test_ls_pool_refuses_the_tradeoff_online_objective_and_lockstep_training():
     # Its SAC arms have no Q_u critic to keep a trade-off with.
     with pytest.raises(ValueError, match="online_objective"):
         LinearScalarizationPool("Hopper-v4", penalties=(0.0, 1.0), online_objective="tradeoff")
+    with pytest.raises(ValueError, match="pool_trainer must be 'process'"):
+        LinearScalarizationPool("Hopper-v4", penalties=(0.0, 1.0), pool_trainer="batched")

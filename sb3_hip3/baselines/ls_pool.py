@@ -29,6 +29,8 @@ class LinearScalarizationPool(HiP3):
     def __init__(self, env_id: str, penalties: Sequence[float] = DEFAULT_PENALTIES, **kwargs: Any) -> None:
         if kwargs.get("online_objective", "reward") != "reward":
             raise ValueError("The LS pool's arms are SACs with one critic: online_objective must be 'reward'")
+        if kwargs.get("pool_trainer", "process") != "process":
+            raise ValueError("The LS pool's learners are SACs, which do not train in lockstep: pool_trainer must be 'process'")
         kwargs["n_reference_vectors"] = len(penalties)
         super().__init__(env_id, **kwargs)
         self.penalties = tuple(float(penalty) for penalty in penalties)
