@@ -54,6 +54,7 @@ def main() -> None:
         f"`{shlex.join(['python', *sys.argv])}`",
         "",
         *__doc__.strip().splitlines()[:-2],
+        "",
         "| rewards | way | v | action per seed | mean ± std | wall s (both vectors, all seeds) |",
         "|---|---|---|---|---|---|",
     ]
