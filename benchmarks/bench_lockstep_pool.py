@@ -1,8 +1,9 @@
 """
 Whether the lockstep trainer builds the pool the per-vector trainer builds: HiP3's offline stage at the ``smoke``
-preset (Hopper-v4, hip3.yml's values) on 2,000 random Hopper transitions, seeds 0-2, with ``pool_trainer="process"``
-and ``"batched"``. Each pool policy's (J_r, J_u) are its model-rollout objectives, as the pool records them; the
-two ways draw other random numbers, so the comparison is between the ways' spreads over seeds.
+preset (Hopper-v4, hip3.yml's values) on 2,000 transitions of D4RL's random recipe (``make_dataset``), seeds 0-2,
+with ``pool_trainer="process"`` and ``"batched"``. Each pool policy's (J_r, J_u) are its model-rollout objectives, as
+the pool records them; the two ways draw other random numbers, so the comparison is between the ways' spreads over
+seeds.
 
     python benchmarks/bench_lockstep_pool.py --seeds 0 1 2 --out benchmarks/results/lockstep_pool.md
 """
@@ -15,8 +16,8 @@ import tempfile
 
 import numpy as np
 from bench_critic_ascent import write_table
-from bench_pool import random_transitions
 
+from sb3_hip3.data import make_dataset
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.hyperparameters import FACE_KEYS, load_hyperparams
 
@@ -27,7 +28,7 @@ def main() -> None:
     parser.add_argument("--preset", default="smoke")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    dataset = random_transitions(2000, seed=0)
+    dataset = make_dataset("Hopper-v4", "random", 2000, seed=0)
     preset = load_hyperparams("hip3", "Hopper-v4", args.preset)
     settings = {key: value for key, value in preset.items() if key not in (*FACE_KEYS, "pool_trainer", "seed", "verbose")}
     lines = [

@@ -16,24 +16,10 @@ import time
 import numpy as np
 import torch as th
 from bench_critic_ascent import write_table
+from bench_tradeoff import VECTORS, tradeoff_mosaic
 
-from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
-
-VECTORS = ((0.9, 0.1), (0.1, 0.9))
-
-
-def learner(vector: tuple[float, float], offset: float, seed: int) -> MOSAIC:
-    return MOSAIC(
-        "MlpPolicy",
-        OneStepTradeoffEnv(reward_offset=offset, uncertainty_slope=2.0),
-        reference_vector=vector,
-        kappa=1.0,
-        policy_kwargs={"net_arch": [64, 64]},
-        seed=seed,
-        device="cpu",
-    )
 
 
 def action(model: MOSAIC) -> float:
@@ -63,7 +49,7 @@ def main() -> None:
             actions: dict[tuple[float, float], list[float]] = {vector: [] for vector in VECTORS}
             start = time.perf_counter()
             for seed in args.seeds:
-                models = [learner(vector, offset, seed) for vector in VECTORS]
+                models = [tradeoff_mosaic(vector, offset, seed) for vector in VECTORS]
                 if way == "alone":
                     for model in models:
                         model.learn(args.steps)

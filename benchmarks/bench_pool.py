@@ -6,9 +6,9 @@ model rollouts, gradient updates, snapshots and their model-rollout scores, chec
 
     python benchmarks/bench_pool.py --units 128 256 --cores 1 2 --out benchmarks/results/pool.md
 
-One ensemble, fitted once on random Hopper-v4 transitions, serves every run (its folder is copied into each run's).
-The figure is the wall time per learner update: the stage's seconds over (reference vectors x gradient updates per
-vector), and its ratio to the per-vector pool's on the same cores.
+One ensemble, fitted once on 5,000 transitions of D4RL's random recipe (``make_dataset``), serves every run (its
+folder is copied into each run's). The figure is the wall time per learner update: the stage's seconds over
+(reference vectors x gradient updates per vector), and its ratio to the per-vector pool's on the same cores.
 """
 
 import argparse
@@ -21,43 +21,16 @@ import tempfile
 import time
 
 import gymnasium as gym
-import numpy as np
 import torch as th
 
 from sb3_hip3.common.io import write_text_atomically
-from sb3_hip3.data import OfflineDataset
+from sb3_hip3.data import make_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
 
 ENV_ID = "Hopper-v4"
 #: MBPO's model (7 members, 5 elites, 4 x 200), fitted for 2 epochs: its speed, not its accuracy, is what is timed.
 ENSEMBLE_KWARGS = {"n_models": 7, "n_elites": 5, "hidden_sizes": (200, 200, 200, 200)}
-
-
-def random_transitions(n: int, seed: int) -> OfflineDataset:
-    """``n`` Hopper-v4 transitions under uniformly random actions."""
-    env = gym.make(ENV_ID)
-    rng = np.random.default_rng(seed)
-    rows: dict[str, list] = {key: [] for key in ("observations", "actions", "rewards", "next_observations", "terminals")}
-    timeouts = []
-    obs, _ = env.reset(seed=seed)
-    for _ in range(n):
-        action = rng.uniform(-1, 1, size=3).astype(np.float32)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(rows, (obs, action, reward, next_obs, terminated)):
-            rows[key].append(value)
-        timeouts.append(truncated and not terminated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    timeouts[-1] = not rows["terminals"][-1]
-    arrays = {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
-    return OfflineDataset(
-        arrays["observations"],
-        arrays["actions"],
-        arrays["rewards"],
-        arrays["next_observations"],
-        arrays["terminals"].astype(bool),
-        np.asarray(timeouts, dtype=bool),
-    )
 
 
 def settings(args: argparse.Namespace, units: int) -> dict:
@@ -87,7 +60,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="markdown file to write (atomically)")
     args = parser.parse_args()
 
-    dataset = random_transitions(5000, seed=0)
+    dataset = make_dataset(ENV_ID, "random", 5000, seed=0)
     updates = args.vectors * (args.global_blocks + 2) * args.block_steps
     rows = []
     with tempfile.TemporaryDirectory() as root:

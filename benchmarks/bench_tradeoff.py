@@ -25,6 +25,19 @@ from sb3_hip3.mosaic import MOSAIC
 VECTORS = ((0.9, 0.1), (0.1, 0.9))
 
 
+def tradeoff_mosaic(vector: tuple[float, float], offset: float, seed: int) -> MOSAIC:
+    """MOSAIC toward ``vector`` on the trade-off task with rewards ``a + offset``, told nothing of their scale."""
+    return MOSAIC(
+        "MlpPolicy",
+        OneStepTradeoffEnv(reward_offset=offset, uncertainty_slope=2.0),
+        reference_vector=vector,
+        kappa=1.0,
+        policy_kwargs={"net_arch": [64, 64]},
+        seed=seed,
+        device="cpu",
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--offsets", type=float, nargs="+", default=[0.0, -1.0, 1.0])
@@ -46,15 +59,7 @@ def main() -> None:
         actions = {}
         for vector in VECTORS:
             start = time.perf_counter()
-            model = MOSAIC(
-                "MlpPolicy",
-                OneStepTradeoffEnv(reward_offset=offset, uncertainty_slope=2.0),
-                reference_vector=vector,
-                kappa=1.0,
-                policy_kwargs={"net_arch": [64, 64]},
-                seed=args.seed,
-                device="cpu",
-            )
+            model = tradeoff_mosaic(vector, offset, args.seed)
             model.learn(args.steps)
             actions[vector] = model.predict(np.zeros((1, 1), dtype=np.float32), deterministic=True)[0].item()
             logged = model.logger.name_to_value

@@ -105,6 +105,27 @@ def as_offline_dataset(data: dict[str, np.ndarray], env_id: str = "Hopper-v4"):
 
 
 #: A HiP3 small enough to build its pool in seconds: 2 reference vectors, 2 + 2x1 blocks of 20 model steps each.
+def make_mosaic(reference_vector=(0.5, 0.5), **kwargs):
+    """A MOSAIC on the one-step trade-off task, with the objective scale given (seed 0, 32 x 32, batch 64)."""
+    from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
+    from sb3_hip3.mosaic import MOSAIC
+
+    kwargs = {
+        "gamma": 0.0,
+        "reward_bounds": (-1.0, 1.0),
+        "utility_bounds": (0.0, 1.0),
+        "horizon": 1.0,
+        "learning_starts": 64,
+        "batch_size": 64,
+        "ent_coef": "auto_0.1",
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "seed": 0,
+        "device": "cpu",
+        **kwargs,
+    }
+    return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
+
+
 TINY_HIP3 = {
     "n_reference_vectors": 2,
     "n_global_blocks": 2,

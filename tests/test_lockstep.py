@@ -1,27 +1,11 @@
 import numpy as np
 import pytest
 import torch as th
+from conftest import make_mosaic
 
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
-
-
-def make_mosaic(reference_vector=(0.5, 0.5), **kwargs) -> MOSAIC:
-    kwargs = {
-        "gamma": 0.0,
-        "reward_bounds": (-1.0, 1.0),
-        "utility_bounds": (0.0, 1.0),
-        "horizon": 1.0,
-        "learning_starts": 64,
-        "batch_size": 64,
-        "ent_coef": "auto_0.1",
-        "policy_kwargs": {"net_arch": [32, 32]},
-        "seed": 0,
-        "device": "cpu",
-        **kwargs,
-    }
-    return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
 
 
 def state(model: MOSAIC) -> dict[str, th.Tensor]:

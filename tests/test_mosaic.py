@@ -3,6 +3,7 @@ import os
 import numpy as np
 import pytest
 import torch as th
+from conftest import make_mosaic
 from stable_baselines3.common.utils import polyak_update as sb3_polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -16,23 +17,6 @@ class NoUncertaintyEnv(OneStepTradeoffEnv):
     def step(self, action):
         obs, reward, terminated, truncated, _ = super().step(action)
         return obs, reward, terminated, truncated, {}
-
-
-def make_mosaic(reference_vector=(0.5, 0.5), **kwargs) -> MOSAIC:
-    kwargs = {
-        "gamma": 0.0,
-        "reward_bounds": (-1.0, 1.0),
-        "utility_bounds": (0.0, 1.0),
-        "horizon": 1.0,
-        "learning_starts": 64,
-        "batch_size": 64,
-        "ent_coef": "auto_0.1",
-        "policy_kwargs": {"net_arch": [32, 32]},
-        "seed": 0,
-        "device": "cpu",
-        **kwargs,
-    }
-    return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
 
 
 def test_alignment_scales():
