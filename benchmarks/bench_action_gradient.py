@@ -12,13 +12,13 @@ states) at the policy's action and at that corner: whether the model knows the c
 ``w Q_u`` does fall at the corner, the median multiple of w that would make the corner lose (``gain Q_r / -gain w Q_u``).
 
 And how hard the offline actor followed those critics: per reference vector, from its MOSAIC training log (one row
-per block, means over the block's updates), the share of blocks in the ascent stage and there the total weight
-``|w_r| + |w_u|`` the step put on ``(grad G_r, grad G_u)`` next to the entropy bonus's weight one (the correction
-stage puts 1 on one of them). MGDA's weights are ``(beta_r, beta_u) + beta_psi dPsi/dJ`` (``ascent_weights``), and
-with the cosine ``dPsi/dJ = (v / |v| - Psi J / |J|) / |J|``, which vanishes as J aligns with v; rebuilt here from the
-block means, so approximate.
+per block, means over the block's updates; a resumed job's logs joined, ``read_job_log``), the share of blocks in the
+ascent stage and there the total weight ``|w_r| + |w_u|`` the step put on ``(grad G_r, grad G_u)`` next to the
+entropy bonus's weight one (the correction stage puts 1 on one of them), MGDA's weight on Psi, and the last block's
+Psi and alpha. MGDA's weights are ``(beta_r, beta_u) + beta_psi dPsi/dJ`` (``ascent_weights``), and with the cosine
+``dPsi/dJ = (v / |v| - Psi J / |J|) / |J|``, which vanishes as J aligns with v. ``--weights-only``: this table alone.
 
-    python benchmarks/bench_action_gradient.py --results <benchmark results root> --data-dir ../shared/datasets \\
+    python benchmarks/bench_action_gradient.py --results benchmarks/results --data-dir ../shared/datasets \\
         --cell hopper-random --seeds 0 1 2 --out benchmarks/results/switch/action-gradient.md
 """
 
@@ -38,6 +38,7 @@ from bench_topk import hip3_pool_path
 from sb3_hip3.benchmark import FAMILY_ENV_IDS, Layout
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
+from sb3_hip3.hip3.offline import read_job_log
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 
@@ -80,64 +81,44 @@ def action_pull(model: MOSAIC, observations: th.Tensor, ensemble: ProbabilisticE
 
 
 def ascent_weight_rows(pool_dir: str) -> list[dict[str, float | str]]:
-    """Per reference vector of a HiP3 pool's offline jobs: ascent share and median ``|w_r| + |w_u|`` in ascent."""
+    """
+    Per reference vector of a HiP3 pool's offline jobs: its logged blocks, their share in the ascent stage and there
+    the median ``|w_r| + |w_u|``, the median MGDA weight on Psi, and the last block's Psi and alpha.
+    """
     rows: list[dict[str, float | str]] = []
     for job_dir in sorted(glob.glob(os.path.join(pool_dir, "offline", "ref*"))):
         with open(os.path.join(job_dir, "job.json")) as file:
             job = json.load(file)
-        log = pd.read_csv(os.path.join(job_dir, "logs", "progress.csv"))
-        vectors = [job["reference_vector"]] * job["n_global_blocks"]
-        vectors += [job["plus"]] * job["n_local_blocks"] + [job["minus"]] * job["n_local_blocks"]
-        totals = []
-        for (_, row), vector in zip(log.iterrows(), vectors):
-            if row["train/stage"] != 1.0:  # a block's mean: 1 only when every update was in the ascent stage
-                continue
-            v, j = np.asarray(vector, dtype=float), np.array([row["train/J_r"], row["train/J_u"]])
-            d_psi = (v / np.linalg.norm(v) - row["train/psi"] * j / np.linalg.norm(j)) / np.linalg.norm(j)
-            weights = np.array([row["train/beta_r"], row["train/beta_u"]]) + row["train/beta_psi"] * d_psi
-            totals.append(float(np.abs(weights).sum()))
+        log = read_job_log(os.path.join(job_dir, "logs")).dropna(subset=["train/stage"])
+        # A block's row holds means over its updates: stage 1 only when every update was in the ascent stage.
+        ascent = log[log["train/stage"] == 1.0]
+        totals = (ascent["train/weight_r"].abs() + ascent["train/weight_u"].abs()).to_numpy()
         rows.append({
-            "reference": os.path.basename(job_dir), "v1": float(job["reference_vector"][0]),
-            "ascent_share": len(totals) / len(vectors),
-            "ascent_weight": float(np.median(totals)) if totals else float("nan"),
+            "reference": os.path.basename(job_dir), "v1": float(job["reference_vector"][0]), "blocks_logged": len(log),
+            "ascent_share": len(ascent) / max(len(log), 1),
+            "ascent_weight": float(np.median(totals)) if len(totals) else float("nan"),
+            "beta_psi": float(ascent["train/beta_psi"].median()) if len(ascent) else float("nan"),
+            "psi_last": float(log["train/psi"].iloc[-1]), "alpha_last": float(log["train/ent_coef"].iloc[-1]),
         })  # fmt: skip
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's pools")
-    parser.add_argument("--data-dir", required=True, help="the benchmark's --data-dir (ready datasets)")
-    parser.add_argument("--preset", default="mini")
-    parser.add_argument("--cell", default="hopper-random")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--states", type=int, default=2048, help="dataset states per policy")
-    parser.add_argument("--out", default=None)
-    args = parser.parse_args()
-    th.set_num_threads(1)
-    env_id = FAMILY_ENV_IDS[args.cell.split("-", 1)[0]]
+def action_pull_lines(args: argparse.Namespace, env_id: str) -> list[str]:
+    """The table of the critics' pull on the action, one row per pool policy of every seed."""
     dataset = load_dataset(os.path.join(args.data_dir, f"{args.cell}.npz"), env_id=env_id)
     rng = np.random.default_rng(0)
     index = rng.choice(len(dataset.observations), size=args.states, replace=False)
     observations = th.as_tensor(dataset.observations[index], dtype=th.float32)
-    rows, pool_dirs = [], []
+    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+    rows = []
     for seed in args.seeds:
-        pool_path = hip3_pool_path(args.results, args.preset, args.cell, seed)
-        pool_dirs.append((seed, os.path.dirname(pool_path)))
-        layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
         ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(env_id, args.cell.split("-", 1)[1], seed), "cpu")
-        for entry in ParetoPool.load(pool_path):
+        for entry in ParetoPool.load(hip3_pool_path(args.results, args.preset, args.cell, seed)):
             model = entry.load_model("cpu", MOSAIC)
             assert isinstance(model, MOSAIC)
             rows.append({"seed": seed, "policy": entry.name, "v1": float(entry.reference_vector[0]),
                          **action_pull(model, observations, ensemble)})  # fmt: skip
-    table = pd.DataFrame(rows)
     lines = [
-        f"# The offline critics' pull on the action at the switch ({args.preset}, {args.cell}, seeds {args.seeds})",
-        "",
-        *__doc__.strip().splitlines()[:-3],
-        f"`{shlex.join(['python', *sys.argv])}`",
-        "",
         f"Means over {args.states} dataset states, one row per pool policy (corner wins: the share of states where "
         "`Q_r + w Q_u` is higher at the corner than at the policy's action):",
         "",
@@ -145,25 +126,56 @@ def main() -> None:
         "| corner wins | u_hat at the action | u_hat at the corner | states where w Q_u falls | w multiple to hold |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for row in table.itertuples():
+    for row in pd.DataFrame(rows).itertuples():
         lines.append(
             f"| {row.seed} | {row.policy} | {row.v1:.2f} | {row.w:.2f} | {row.mean_abs_action:.2f} | {row.grad_q_r:.2f} | "
             f"{row.grad_w_q_u:.2f} | {row.cosine:.2f} | {row.corner_gain_q_r:.2f} | {row.corner_gain_w_q_u:.2f} | "
             f"{row.corner_wins:.2f} | {row.u_hat_policy:.2f} | {row.u_hat_corner:.2f} | {row.u_falls:.2f} | "
             f"{row.w_multiple:.1f} |"
         )
-    lines += [
+    return [*lines, ""]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's pools")
+    parser.add_argument("--data-dir", help="the benchmark's --data-dir (ready datasets); not with --weights-only")
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--cell", default="hopper-random")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--states", type=int, default=2048, help="dataset states per policy")
+    parser.add_argument("--weights-only", action="store_true", help="only the offline actors' weights (the logs)")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    if not args.weights_only and args.data_dir is None:
+        parser.error("--data-dir is needed for the critics' pull (or pass --weights-only)")
+    th.set_num_threads(1)
+    env_id = FAMILY_ENV_IDS[args.cell.split("-", 1)[0]]
+    lines = [
+        f"# The offline critics' pull on the action at the switch ({args.preset}, {args.cell}, seeds {args.seeds})",
         "",
-        "The offline actor's weight on its critics (per reference vector's job; ascent weight: median over its "
-        "ascent-stage blocks of |w_r| + |w_u|, against the entropy bonus's 1):",
+        *__doc__.strip().splitlines()[:-3],
+        f"`{shlex.join(['python', *sys.argv])}`",
         "",
-        "| seed | job | v1 | blocks in ascent | ascent weight |",
-        "|---|---|---|---|---|",
     ]
-    for seed, pool_dir in pool_dirs:
+    if not args.weights_only:
+        lines += action_pull_lines(args, env_id)
+    lines += [
+        "The offline actor's weight on its critics (per reference vector's job, over its logged blocks; ascent weight:"
+        " median over its ascent-stage blocks of |w_r| + |w_u|, against the entropy bonus's 1; beta_psi: MGDA's median"
+        " weight on Psi there; Psi and alpha at the last block):",
+        "",
+        "| seed | job | v1 | blocks logged | blocks in ascent | ascent weight | beta_psi | last Psi | last alpha |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for seed in args.seeds:
+        pool_dir = os.path.dirname(hip3_pool_path(args.results, args.preset, args.cell, seed))
         for row in ascent_weight_rows(pool_dir):
-            weight = "-" if np.isnan(row["ascent_weight"]) else f"{row['ascent_weight']:.3f}"
-            lines.append(f"| {seed} | {row['reference']} | {row['v1']:.2f} | {row['ascent_share']:.2f} | {weight} |")
+            weight, beta = ("-" if np.isnan(row[k]) else f"{row[k]:.3g}" for k in ("ascent_weight", "beta_psi"))
+            lines.append(
+                f"| {seed} | {row['reference']} | {row['v1']:.2f} | {row['blocks_logged']} | {row['ascent_share']:.2f} "
+                f"| {weight} | {beta} | {row['psi_last']:.3f} | {row['alpha_last']:.2g} |"
+            )
     write_table(lines, args.out, append=False)
 
 

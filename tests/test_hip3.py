@@ -160,6 +160,14 @@ def test_interrupted_offline_run_resumes_without_redoing_snapshots(tmp_path, hop
     assert calls_after["n"] == 6
     assert os.stat(snapshot).st_mtime_ns == stamp
     assert len(hip3.pool) == 4
+    # The first run's logs were kept: its 3 blocks in progress.csv, the resumed block in progress-1.csv.
+    logs = os.path.join(run_dir, "offline", "ref0", "logs")
+    before, after = (pd.read_csv(os.path.join(logs, name)) for name in ("progress.csv", "progress-1.csv"))
+    assert len(before) == 3 and len(after) == 1
+    assert after["train/n_updates"].iloc[0] > before["train/n_updates"].iloc[-1]
+    assert sorted(os.listdir(os.path.join(run_dir, "offline", "ref1", "logs"))) == ["progress.csv"]
+    whole = offline_module.read_job_log(logs)
+    assert whole["train/n_updates"].tolist() == [*before["train/n_updates"], *after["train/n_updates"]]
     # The refill is outside the block's budget: the resumed block trained as many updates as an uninterrupted one.
     uninterrupted = HiP3("Hopper-v4", run_dir=str(tmp_path / "whole"), **TINY_HIP3).learn_offline(hopper_dataset)
     assert {e.name: e.step for e in hip3.pool} == {e.name: e.step for e in uninterrupted.pool}

@@ -15,14 +15,15 @@ import copy
 import inspect
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger, make_output_format
 
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
 from sb3_hip3.common.io import save_atomically, write_text_atomically
@@ -100,6 +101,52 @@ def read_progress(job_dir: str) -> dict[str, Any]:
         return {"blocks_done": 0, "snapshots": []}
     with open(path) as file:
         return json.load(file)
+
+
+def job_logger(log_dir: str, formats: Sequence[str], resumed: bool) -> Logger:
+    """
+    The SB3 logger of a reference-vector job, writing ``formats`` into ``log_dir``.
+
+    SB3's file formats open their files for writing, so a resumed job would erase the logs of the blocks it already
+    trained: a resumed job writes beside them instead, with the suffix ``-1``, ``-2``, ... of the first resume not yet
+    on disk (``progress.csv``, then ``progress-1.csv``, ...). Concatenated in that order they are the job's whole log;
+    a block trained but not committed before a stop appears twice (keep the last row of each ``train/n_updates``).
+    """
+    os.makedirs(log_dir, exist_ok=True)
+    suffix = ""
+    if resumed:
+        existing = set(os.listdir(log_dir))
+        resume = 1
+        while any(name.split(".")[0] == f"{stem}-{resume}" for name in existing for stem in ("progress", "log")):
+            resume += 1
+        suffix = f"-{resume}"
+    return Logger(folder=log_dir, output_formats=[make_output_format(f, log_dir, suffix) for f in formats])
+
+
+def read_job_log(log_dir: str) -> pd.DataFrame:
+    """
+    A reference-vector job's whole CSV log (see :func:`job_logger`): ``progress.csv`` and the files of its resumes in
+    order, one row per logged block, the last of any rows with the same ``train/n_updates``.
+
+    :raises FileNotFoundError: if ``log_dir`` holds no ``progress.csv``.
+    """
+    first = os.path.join(log_dir, "progress.csv")
+    if not os.path.exists(first):
+        raise FileNotFoundError(f"No progress.csv in {log_dir}: the job has not logged a block (or logs no 'csv')")
+    resumes = sorted(
+        (int(name[len("progress-") : -len(".csv")]), name)
+        for name in os.listdir(log_dir)
+        if name.startswith("progress-") and name.endswith(".csv") and name[len("progress-") : -len(".csv")].isdigit()
+    )
+    paths = [first, *(os.path.join(log_dir, name) for _, name in resumes)]
+    # A run stopped before its first block's end leaves an empty file (SB3 writes the header with the first row).
+    parts = [pd.read_csv(path) for path in paths if os.path.getsize(path) > 0]
+    if not parts:
+        return pd.DataFrame()
+    log = pd.concat(parts, ignore_index=True)
+    if "train/n_updates" in log:
+        log = log.drop_duplicates("train/n_updates", keep="last").reset_index(drop=True)
+    return log
 
 
 def run_reference_vector_job(job: ReferenceVectorJob) -> list[dict[str, Any]]:
@@ -206,7 +253,7 @@ class _OpenJob:
             self.model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         else:
             self.model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
-        self.model.set_logger(configure(os.path.join(job.job_dir, "logs"), list(job.log_formats)))
+        self.model.set_logger(job_logger(os.path.join(job.job_dir, "logs"), job.log_formats, progress["blocks_done"] > 0))
         if progress["blocks_done"] == 0 and job.bc_steps > 0:
             _clone_behaviour(self.model, job, start_states)
         if progress["blocks_done"] > 0:
