@@ -18,6 +18,10 @@ paper: &paper
   # above 0.02: on the mini Hopper model 0.05 already overestimates beyond any reachable return and 0.1 / 0.25 diverge
   # (benchmarks/results/offline_tau.md). MOPO's offline stage, on the same budget, uses it too.
   offline_tau: 0.005
+  # Not in Table 6: the offline learners' temperature learning rate (MOPO's offline SAC too); null: learning_rate. In N
+  # updates Adam takes alpha at most exp(-N lr) below its start (4,000 updates at 3e-4: 0.30), so a cut budget may
+  # raise it; measured: benchmarks/results/switch/action-gradient*.md (README, HiP3 section).
+  offline_ent_coef_learning_rate: null
   ent_coef: 'auto'
   max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
   # Not in Table 6: what each arm's online SAC maximizes. 'reward' is Alg. 1 line 27; 'tradeoff' keeps the arm's

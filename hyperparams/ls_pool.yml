@@ -16,6 +16,7 @@ paper: &paper
   gamma: 0.99
   tau: 0.005
   offline_tau: 0.005              # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
+  offline_ent_coef_learning_rate: null  # hip3.yml's: the offline temperature's own rate
   ent_coef: 'auto'
   max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   online_objective: 'reward'      # its SAC arms have no Q_u critic: SAC on the reward either way

@@ -30,6 +30,7 @@ paper: &paper
   offline_rollout_batch_size: 50
   offline_updates: 1000000         # 5 x (180 + 2 x 10) x 1000
   offline_tau: 0.005               # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
+  offline_ent_coef_learning_rate: null  # hip3.yml's: the offline temperature's own rate
 
   # ---- online: MBPO, as mbpo.yml
   learning_starts: 0

@@ -229,6 +229,11 @@ def test_an_interrupted_lockstep_run_levels_its_jobs_and_resumes(offline_hip3, t
     assert {e.name: e.step for e in hip3.pool} == {e.name: e.step for e in offline_hip3.pool}
 
 
+def test_offline_temperature_rate_is_checked(tmp_path):
+    with pytest.raises(ValueError, match="offline_ent_coef_learning_rate must be positive"):
+        HiP3("Hopper-v4", run_dir=str(tmp_path), offline_ent_coef_learning_rate=0.0)
+
+
 def test_pool_trainer_is_checked(tmp_path):
     with pytest.raises(ValueError, match="pool_trainer must be one of"):
         HiP3("Hopper-v4", run_dir=str(tmp_path), pool_trainer="threads")

@@ -35,6 +35,7 @@ def assert_same_state(got: MOSAIC, want: MOSAIC, atol: float = 1e-6) -> None:
         {"constraint_threshold": -1.0, "ascent_scale": "unit"},
         {"constraint_threshold": 1.01},
         {"reference_vector": (0.9, 0.1), "max_ent_coef": 0.05},
+        {"reference_vector": (0.9, 0.1), "ent_coef_learning_rate": 0.01},
     ],
 )
 def test_a_learner_alone_steps_as_mosaic_does(kwargs):
@@ -117,6 +118,8 @@ def test_learners_that_cannot_share_a_network_are_refused():
         LockstepMOSAIC([make_mosaic(), make_mosaic(policy_kwargs={"net_arch": [32, 32], "optimizer_class": th.optim.SGD})])
     with pytest.raises(ValueError, match="temperature"):
         LockstepMOSAIC([make_mosaic(), make_mosaic(ent_coef=0.1)])
+    with pytest.raises(ValueError, match="ent_coef_learning_rate"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(ent_coef_learning_rate=0.01)])
     trained = make_mosaic().learn(100)
     with pytest.raises(ValueError, match="different optimizer steps"):
         LockstepMOSAIC([make_mosaic(), trained])

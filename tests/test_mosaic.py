@@ -378,3 +378,23 @@ def test_entropy_coefficient_cap_holds_through_updates_and_load(tmp_path):
     assert loaded.max_ent_coef == 0.5
     loaded.learn(200, reset_num_timesteps=False)
     assert th.exp(loaded.log_ent_coef).item() <= 0.5 + 1e-6
+
+
+def test_temperature_learning_rate_holds_through_updates_and_load(tmp_path):
+    # The one-step task's entropy target lies above any policy's entropy: every update pushes alpha up.
+    def drift(model, timesteps, **kwargs):
+        start = model.log_ent_coef.item()
+        model.learn(timesteps, **kwargs)
+        return model.log_ent_coef.item() - start
+
+    default = drift(make_mosaic(target_entropy=5.0), 200)
+    model = make_mosaic(target_entropy=5.0, ent_coef_learning_rate=0.01)
+    fast = drift(model, 200)  # 136 updates after the 64 warm-up steps
+    assert 0 < default <= 136 * 3e-4 * 1.05
+    assert 0.5 * 136 * 0.01 <= fast <= 136 * 0.01 * 1.05
+    model.save(tmp_path / "fast.zip")
+    loaded = MOSAIC.load(tmp_path / "fast.zip", env=OneStepTradeoffEnv(), device="cpu")
+    assert loaded.ent_coef_learning_rate == 0.01
+    assert drift(loaded, 100, reset_num_timesteps=False) >= 0.5 * 100 * 0.01
+    with pytest.raises(ValueError, match="ent_coef_learning_rate must be positive"):
+        make_mosaic(ent_coef_learning_rate=0.0)

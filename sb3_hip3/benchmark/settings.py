@@ -35,6 +35,7 @@ _DYNA_KEYS = (
     "real_ratio",
 )  # fmt: skip
 _OFFLINE_BUDGET_KEYS = ("n_reference_vectors", "n_global_blocks", "n_local_blocks", "block_steps")
+_MOPO_OFFLINE_KEYS = ("offline_rollout_batch_size", "offline_tau", "offline_ent_coef_learning_rate")
 _PEER_KEYS = ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS)
 #: The keys of HiP3's preset (hip3.yml) each method's jobs read, None for all: its settings hash covers these only, so
 #: an edit of HiP3's own keys does not rerun the baselines. The jobs read their settings through
@@ -44,7 +45,7 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
     "ls_pool": None,
     "sac": _SAC_KEYS,
     "mbpo": _SAC_KEYS + _DYNA_KEYS,
-    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size", "offline_tau"),
+    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + _MOPO_OFFLINE_KEYS,
     "d3rlpy_calql": _PEER_KEYS,
     "d3rlpy_iql": _PEER_KEYS,
 }
@@ -66,6 +67,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "warm_start_bandit": False,
     "bc_steps": 0,
     "pool_trainer": "process",
+    "offline_ent_coef_learning_rate": None,
 }
 
 #: Raised when a change alters what an opt-in setting computes away from its neutral value: the jobs that set it

@@ -32,6 +32,7 @@ from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, write_text_atomically
 from sb3_hip3.common.parallel import check_executor, process_executor, ray_executor
 from sb3_hip3.common.pareto import neighbour_vectors, reference_vectors
+from sb3_hip3.common.temperature import checked_temperature_learning_rate
 from sb3_hip3.data import OfflineDataset, load_dataset
 from sb3_hip3.dynamics.dyna import INITIAL_ROLLOUT_STATES, DynaCallback, MixedReplayBuffer
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble, copy_ensemble
@@ -167,6 +168,10 @@ class HiP3:
     :param offline_tau: MOSAIC's Polyak coefficient; a preset that scales the offline budget down scales it up by
         the same factor, so that the critics get the paper's number of target-network time constants before the
         switch (``None``: ``tau``).
+    :param offline_ent_coef_learning_rate: the offline learners' temperature learning rate (MOSAIC's
+        ``ent_coef_learning_rate``; the LS pool's SACs get it too). In N updates Adam takes alpha at most
+        ``exp(-N lr)`` below its start, so a preset that cuts the updates per vector can raise it to keep the
+        temperature's reach; ``None``: ``learning_rate``.
     :param ent_coef: the online SAC temperature, always tuned: ``"auto"`` starts each policy at its offline MOSAIC
         alpha (in reward units), ``"auto_<x>"`` at x.
     :param max_ent_coef: Table 6's "Max SAC alpha": upper bound on the tuned temperature, offline (MOSAIC, in its
@@ -270,6 +275,7 @@ class HiP3:
         gamma: float = 0.99,
         tau: float = 0.005,
         offline_tau: float | None = None,
+        offline_ent_coef_learning_rate: float | None = None,
         gradient_steps: int = 15,
         ent_coef: str = "auto",
         max_ent_coef: float | None = 1.0,
@@ -346,6 +352,9 @@ class HiP3:
         self.real_ratio = real_ratio
         self.learning_rate, self.batch_size, self.gamma, self.tau = learning_rate, batch_size, gamma, tau
         self.offline_tau = tau if offline_tau is None else offline_tau
+        self.offline_ent_coef_learning_rate = checked_temperature_learning_rate(
+            offline_ent_coef_learning_rate, "offline_ent_coef_learning_rate"
+        )
         self.gradient_steps, self.ent_coef, self.max_ent_coef = gradient_steps, ent_coef, max_ent_coef
         self.online_objective = online_objective
         self.uncertainty_brake = uncertainty_brake
@@ -532,6 +541,9 @@ class HiP3:
             "max_ent_coef": self.max_ent_coef,
             **self.mosaic_kwargs,
         }
+        if self.offline_ent_coef_learning_rate is not None:
+            # Only when set: the jobs recorded before this setting existed describe the same jobs.
+            mosaic_kwargs["ent_coef_learning_rate"] = self.offline_ent_coef_learning_rate
         jobs = []
         for i, vector in enumerate(vectors):
             plus, minus = neighbour_vectors(vector, self.epsilon)

@@ -140,7 +140,9 @@ class LockstepMOSAIC:
                 raise ValueError(f"learner {i}: lockstep training does not support gSDE")
             if learner.n_steps != 1 or policy.critic.n_critics != 2 or learner.critic_u.n_critics != 2:
                 raise ValueError(f"learner {i}: lockstep training needs 1-step returns and twin critics")
-            for name in ("batch_size", "gamma", "tau", "target_update_interval", "kappa", "device", "learning_rate"):
+            shared = ("batch_size", "gamma", "tau", "target_update_interval", "kappa", "device", "learning_rate",
+                      "ent_coef_learning_rate")  # fmt: skip
+            for name in shared:
                 if getattr(learner, name) != getattr(first, name):
                     raise ValueError(
                         f"learner {i}'s {name} is {getattr(learner, name)!r}, learner 0's {getattr(first, name)!r}: "
@@ -316,10 +318,11 @@ class LockstepMOSAIC:
         n = len(self.learners)
         first = self.learners[0]
         learning_rate = first.lr_schedule(first._current_progress_remaining)
-        for optimizer in (self.actor_optimizer, self.critic_optimizer, self.ent_coef_optimizer):
+        rates = (learning_rate, learning_rate, first.ent_coef_learning_rate or learning_rate)
+        for optimizer, rate in zip((self.actor_optimizer, self.critic_optimizer, self.ent_coef_optimizer), rates):
             if optimizer is not None:
                 for group in optimizer.param_groups:
-                    group["lr"] = learning_rate
+                    group["lr"] = rate
         for learner in self.learners:
             learner.logger.record("train/learning_rate", learning_rate)
         references = [

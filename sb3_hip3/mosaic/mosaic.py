@@ -17,7 +17,11 @@ from stable_baselines3.sac import SAC
 from torch.nn import functional as F
 
 from sb3_hip3.common.mgda import min_norm_weights_from_gram
-from sb3_hip3.common.temperature import cap_entropy_coefficient
+from sb3_hip3.common.temperature import (
+    cap_entropy_coefficient,
+    checked_temperature_learning_rate,
+    fix_temperature_learning_rate,
+)
 from sb3_hip3.common.wrappers import VecCastObservation, same_box_but_dtype
 from sb3_hip3.mosaic.buffers import MultiObjectiveReplayBuffer, MultiObjectiveReplayBufferSamples
 from sb3_hip3.mosaic.objectives import ObjectiveScale
@@ -190,6 +194,9 @@ class MOSAIC(SAC):
     :param similarity: ``"cosine"`` (paper) or ``"kl"`` (P3), see :func:`alignment`.
     :param max_ent_coef: upper bound on the tuned alpha (Table 6: 1.0; alpha is in normalized-reward units here);
         ``None``: unbounded, as SB3's SAC.
+    :param ent_coef_learning_rate: the temperature's own learning rate (see
+        :func:`~sb3_hip3.common.temperature.fix_temperature_learning_rate`: in N updates Adam takes alpha at most
+        ``exp(-N lr)`` below its start); ``None``: ``learning_rate``'s schedule, as SB3's SAC.
     :param ascent_gram: ``"parameters"`` (exact MGDA on the actor-parameter gradients, the paper's Eq. 5) or
         ``"actions"`` (MGDA-UB, cheaper; see step 4).
     :param ascent_scale: ``"mgda"`` (the ascent step's weights as MGDA gives them, Alg. 2) or ``"unit"`` (the same
@@ -217,6 +224,7 @@ class MOSAIC(SAC):
         horizon: float | None = None,
         similarity: str = "cosine",
         max_ent_coef: float | None = None,
+        ent_coef_learning_rate: float | None = None,
         ascent_gram: str = "parameters",
         ascent_scale: str = "mgda",
         learning_rate: float | Schedule = 3e-4,
@@ -317,6 +325,7 @@ class MOSAIC(SAC):
         self.horizon = None if horizon is None else float(horizon)
         self.similarity = similarity
         self.max_ent_coef = max_ent_coef
+        self.ent_coef_learning_rate = checked_temperature_learning_rate(ent_coef_learning_rate)
         self.ascent_gram = ascent_gram
         self.ascent_scale = ascent_scale
         self.objective_scale: ObjectiveScale | None = None
@@ -332,6 +341,8 @@ class MOSAIC(SAC):
         self.batch_norm_stats_u_target = get_parameters_by_name(self.critic_u_target, ["running_"])
         if self.max_ent_coef is not None and self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             cap_entropy_coefficient(self.ent_coef_optimizer, self.log_ent_coef, self.max_ent_coef)
+        if self.ent_coef_learning_rate is not None and self.ent_coef_optimizer is not None:
+            fix_temperature_learning_rate(self.ent_coef_optimizer, self.ent_coef_learning_rate)
 
     def _create_aliases(self) -> None:
         super()._create_aliases()
