@@ -15,6 +15,7 @@ import copy
 import inspect
 import json
 import os
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -135,9 +136,9 @@ def read_job_log(log_dir: str) -> pd.DataFrame:
     if not os.path.exists(first):
         raise FileNotFoundError(f"No progress.csv in {log_dir}: the job has not logged a block (or logs no 'csv')")
     resumes = sorted(
-        (int(name[len("progress-") : -len(".csv")]), name)
-        for name in os.listdir(log_dir)
-        if name.startswith("progress-") and name.endswith(".csv") and name[len("progress-") : -len(".csv")].isdigit()
+        (int(match.group(1)), match.group(0))
+        for match in (re.fullmatch(r"progress-(\d+)\.csv", name) for name in os.listdir(log_dir))
+        if match is not None
     )
     paths = [first, *(os.path.join(log_dir, name) for _, name in resumes)]
     # A run stopped before its first block's end leaves an empty file (SB3 writes the header with the first row).
