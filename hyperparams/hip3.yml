@@ -18,9 +18,11 @@ paper: &paper
   # above 0.02: on the mini Hopper model 0.05 already overestimates beyond any reachable return and 0.1 / 0.25 diverge
   # (benchmarks/results/offline_tau.md). MOPO's offline stage, on the same budget, uses it too.
   offline_tau: 0.005
-  # Not in Table 6: the offline learners' temperature learning rate (MOPO's offline SAC too); null: learning_rate. In N
-  # updates Adam takes alpha at most exp(-N lr) below its start (4,000 updates at 3e-4: 0.30), so a cut budget may
-  # raise it; measured: benchmarks/results/switch/action-gradient*.md (README, HiP3 section).
+  # Not in Table 6: the offline learners' temperature learning rate (MOPO's offline SAC too); null: learning_rate.
+  # Adam moves log alpha by at most about its rate per update: Table 6's 200,000 updates per vector at 3e-4 reach 60
+  # nats, mini's 4,000 only 1.2 (every mini vector's alpha stopped at exp(-1.2) = 0.30; midi's fell at that rate to
+  # its end: benchmarks/results/switch/action-gradient*.md). A preset that cuts the updates per vector by f
+  # multiplies the rate by f (60 nats again), capped at 0.015 (mini's; stable: benchmarks/results/offline_alpha.md).
   offline_ent_coef_learning_rate: null
   ent_coef: 'auto'
   max_ent_coef: 1.0               # "Max SAC alpha", both stages (offline: in MOSAIC's normalized-reward units)
@@ -117,8 +119,8 @@ Walker2d-v4:
   gradient_steps: 20
 
 # Hours on 2 CPU cores: the largest budget these machines afford for the Hopper cells. Offline: 5 x (36 + 2 x 2) x 1000
-# = 200,000 MOSAIC updates (40,000 per vector, 1/5 of Table 6's: offline_tau x 5, capped) and 20 policies; online: 30,000 real
-# steps with 5 updates each.
+# = 200,000 MOSAIC updates (40,000 per vector, 1/5 of Table 6's: offline_tau x 5, capped, and the offline temperature's
+# rate x 5) and 20 policies; online: 30,000 real steps with 5 updates each.
 midi:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
@@ -127,6 +129,7 @@ midi:
   block_steps: 1000
   n_offline_policies: 20
   offline_tau: 0.02               # 0.005 x 5 = 0.025, capped at 0.02 (see the paper block)
+  offline_ent_coef_learning_rate: 0.0015  # 3e-4 x 5 (see the paper block)
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_timesteps: 30000
   n_online_policies: 3
@@ -145,8 +148,9 @@ midi:
   warm_start_bandit: true
 
 # Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
-# updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50, capped) and 10 policies; online: 10,000 real steps with 5
-# updates each. The online tau stays SAC's: 50,000 online updates are SAC's usual regime for it.
+# updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50, capped, and the offline temperature's rate x 50) and 10
+# policies; online: 10,000 real steps with 5 updates each. The online tau and temperature rate stay SAC's: 50,000 online
+# updates are SAC's usual regime for them.
 mini:
   policy_kwargs: "dict(net_arch=[128, 128])"
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128))"
@@ -156,6 +160,7 @@ mini:
   block_steps: 200
   n_offline_policies: 10
   offline_tau: 0.02               # 0.005 x 50 = 0.25 diverges: capped at 0.02 (see the paper block)
+  offline_ent_coef_learning_rate: 0.015  # 3e-4 x 50 (see the paper block)
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_model_eval_rollouts: 20
   n_timesteps: 10000
@@ -191,6 +196,7 @@ smoke:
   block_steps: 25
   n_offline_policies: 4
   offline_tau: 0.02               # capped (see the paper block)
+  offline_ent_coef_learning_rate: 0.015  # capped (see the paper block)
   offline_rollout_batch_size: 10
   constraint_threshold: 0.985
   n_model_eval_rollouts: 4

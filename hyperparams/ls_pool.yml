@@ -87,6 +87,7 @@ midi:
   block_steps: 1000
   n_offline_policies: 20
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.0015
   n_timesteps: 30000
   n_online_policies: 3
   topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
@@ -123,6 +124,7 @@ mini:
   eval_freq: 1000
   n_eval_episodes: 10
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.015
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.
@@ -136,6 +138,7 @@ smoke:
   n_local_blocks: 1
   block_steps: 25
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.015
   n_offline_policies: 4
   offline_rollout_batch_size: 10
   n_model_eval_rollouts: 4

@@ -63,6 +63,7 @@ midi:
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
   offline_updates: 200000
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.0015
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 10000
@@ -76,6 +77,7 @@ mini:
   model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   offline_updates: 20000
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.015
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
@@ -92,6 +94,7 @@ smoke:
   offline_rollout_batch_size: 10
   offline_updates: 200
   offline_tau: 0.02
+  offline_ent_coef_learning_rate: 0.015
   gradient_steps: 1
   model_train_freq: 100
   rollout_batch_size: 100
