@@ -18,7 +18,8 @@ paper: &paper
   # above 0.02: on the mini Hopper model 0.05 already overestimates beyond any reachable return and 0.1 / 0.25 diverge
   # (benchmarks/results/offline_tau.md). MOPO's offline stage, on the same budget, uses it too.
   offline_tau: 0.005
-  # Not in Table 6: the offline learners' temperature learning rate (MOPO's offline SAC too); null: learning_rate.
+  # Not in Table 6: MOSAIC's temperature learning rate (MOSAIC only: MOPO's and the LS pool's SACs keep SAC's); null:
+  # learning_rate.
   # Adam moves log alpha by at most about its rate per update: Table 6's 200,000 updates per vector at 3e-4 reach 60
   # nats, mini's 4,000 only 1.2 (every mini vector's alpha stopped at exp(-1.2) = 0.30; midi's fell at that rate to
   # its end: benchmarks/results/switch/action-gradient*.md). A preset that cuts the updates per vector by f

@@ -16,7 +16,7 @@ paper: &paper
   gamma: 0.99
   tau: 0.005
   offline_tau: 0.005              # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
-  offline_ent_coef_learning_rate: null  # hip3.yml's: the offline temperature's own rate
+  offline_ent_coef_learning_rate: null  # MOSAIC's only: the LS pool's SACs keep SAC's temperature rate
   ent_coef: 'auto'
   max_ent_coef: 1.0               # online only: the offline jobs are SB3's SAC, which has no cap
   online_objective: 'reward'      # its SAC arms have no Q_u critic: SAC on the reward either way
@@ -87,7 +87,7 @@ midi:
   block_steps: 1000
   n_offline_policies: 20
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.0015
+  offline_ent_coef_learning_rate: 0.0015  # hip3.yml's (its SACs keep SAC's rate)
   n_timesteps: 30000
   n_online_policies: 3
   topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
@@ -124,7 +124,7 @@ mini:
   eval_freq: 1000
   n_eval_episodes: 10
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.015
+  offline_ent_coef_learning_rate: 0.015  # hip3.yml's (its SACs keep SAC's rate)
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.
@@ -138,7 +138,7 @@ smoke:
   n_local_blocks: 1
   block_steps: 25
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.015
+  offline_ent_coef_learning_rate: 0.015  # hip3.yml's (its SACs keep SAC's rate)
   n_offline_policies: 4
   offline_rollout_batch_size: 10
   n_model_eval_rollouts: 4

@@ -30,7 +30,6 @@ paper: &paper
   offline_rollout_batch_size: 50
   offline_updates: 1000000         # 5 x (180 + 2 x 10) x 1000
   offline_tau: 0.005               # hip3.yml's: scaled up as the offline budget is cut, capped at 0.02
-  offline_ent_coef_learning_rate: null  # hip3.yml's: the offline temperature's own rate
 
   # ---- online: MBPO, as mbpo.yml
   learning_starts: 0
@@ -63,7 +62,6 @@ midi:
   ensemble_kwargs: "dict(n_models=5, n_elites=3, hidden_sizes=(128, 128, 128), uncertainty='aleatoric')"
   offline_updates: 200000
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.0015
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 10000
@@ -77,7 +75,6 @@ mini:
   model_fit_kwargs: "dict(max_epochs=None)"   # early stopping (the model fit is never cut short)
   offline_updates: 20000
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.015
   gradient_steps: 5
   model_train_freq: 1000
   rollout_batch_size: 5000
@@ -94,7 +91,6 @@ smoke:
   offline_rollout_batch_size: 10
   offline_updates: 200
   offline_tau: 0.02
-  offline_ent_coef_learning_rate: 0.015
   gradient_steps: 1
   model_train_freq: 100
   rollout_batch_size: 100

@@ -120,10 +120,7 @@ MBPO_KEYS = MBPO_MODEL_KEYS + tuple(key for key in _SAC_KEYS if key != "replay_b
 
 #: The offline MOPO stage of MOPO + MBPO: lambda and h (default: ``MOPO_CONFIGS`` for the dataset), the model VecEnv's
 #: n_envs, and the number of SAC gradient updates (one per model VecEnv step).
-MOPO_OFFLINE_KEYS = (
-    "penalty_coef", "offline_rollout_length", "offline_rollout_batch_size", "offline_updates", "offline_tau",
-    "offline_ent_coef_learning_rate",
-)  # fmt: skip
+MOPO_OFFLINE_KEYS = ("penalty_coef", "offline_rollout_length", "offline_rollout_batch_size", "offline_updates", "offline_tau")
 
 #: HiP3's keys that only place or constrain MOSAIC's reference vectors. The linear-scalarization pool trains SAC on one
 #: penalty per job instead, so it takes ``penalties`` (whose length is the number of jobs) in their place.

@@ -344,7 +344,6 @@ def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folde
     rollout_batch_size = hyperparams.pop("offline_rollout_batch_size")
     penalty_coef = hyperparams.pop("penalty_coef")
     offline_tau = hyperparams.pop("offline_tau", None)
-    offline_ent_coef_learning_rate = hyperparams.pop("offline_ent_coef_learning_rate", None)
     ensemble_kwargs = hyperparams.pop("ensemble_kwargs", {})
     common: dict[str, Any] = {"seed": args.seed, "device": args.device}
     fit_kwargs = hyperparams.get("model_fit_kwargs", {})
@@ -353,8 +352,6 @@ def train_mopo_mbpo(args: argparse.Namespace, hyperparams: dict[str, Any], folde
     sac_kwargs = {key: hyperparams[key] for key in MOPO_SAC_KEYS if key in hyperparams}
     if offline_tau is not None:
         sac_kwargs["tau"] = offline_tau
-    if offline_ent_coef_learning_rate is not None:
-        sac_kwargs["ent_coef_learning_rate"] = offline_ent_coef_learning_rate
     mopo = train_mopo(
         ensemble,
         dataset,

@@ -173,14 +173,9 @@ def test_mopo_needs_a_model_env():
 def test_linear_scalarization_pool(tmp_path):
     dataset = as_offline_dataset(hopper_random_transitions(1500, seed=1))
     kwargs = {key: value for key, value in TINY_HIP3.items() if key != "n_reference_vectors"}
-    pool = LinearScalarizationPool(
-        "Hopper-v4", penalties=(0.0, 2.0), run_dir=str(tmp_path / "run"), offline_ent_coef_learning_rate=0.05, **kwargs
-    )
+    pool = LinearScalarizationPool("Hopper-v4", penalties=(0.0, 2.0), run_dir=str(tmp_path / "run"), **kwargs)
     pool.learn_offline(dataset)
     assert len(pool.pool) == 4 and all(isinstance(entry.load_model("cpu", SAC), SAC) for entry in pool.pool)
-    # SB3's SAC takes no temperature rate, yet its optimizer got one: at 3e-4 its few updates could not take log
-    # alpha below -0.03.
-    assert all(entry.load_model("cpu", SAC).log_ent_coef.item() < -0.5 for entry in pool.pool)
     assert not any(hasattr(entry.load_model("cpu", SAC), "reference_vector") for entry in pool.pool)
     pool.finetune("Hopper-v4", total_timesteps=150)
     pool.save(tmp_path / "ls.zip")

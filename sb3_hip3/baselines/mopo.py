@@ -4,7 +4,6 @@ from typing import Any
 
 from stable_baselines3 import SAC
 
-from sb3_hip3.common.temperature import checked_temperature_learning_rate, fix_temperature_learning_rate
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, UncertaintyPenalty
 
 #: MOPO's D4RL configs (rollout length h, penalty coefficient lambda) per (env family, dataset kind), read from the
@@ -39,31 +38,19 @@ class MOPO(SAC):
 
     :param env: the model env (its ``reward_fn`` is replaced).
     :param penalty_coef: lambda.
-    :param ent_coef_learning_rate: the temperature's own learning rate (a scaled-down run's, see
-        :func:`~sb3_hip3.common.temperature.fix_temperature_learning_rate`); ``None``: SAC's ``learning_rate``.
     The remaining parameters are SAC's.
     """
 
-    def __init__(
-        self,
-        policy: str | type,
-        env: ModelEnvVecEnv | None,
-        penalty_coef: float = 1.0,
-        ent_coef_learning_rate: float | None = None,
-        **kwargs: Any,
-    ) -> None:
+    def __init__(self, policy: str | type, env: ModelEnvVecEnv | None, penalty_coef: float = 1.0, **kwargs: Any) -> None:
         # env is None only when SB3's load() rebuilds the model; _setup_model attaches the penalty then.
         if env is not None and not isinstance(env, ModelEnvVecEnv):
             raise TypeError(f"MOPO learns in a ModelEnvVecEnv, got {type(env).__name__}")
         self.penalty_coef = penalty_coef
-        self.ent_coef_learning_rate = checked_temperature_learning_rate(ent_coef_learning_rate)
         super().__init__(policy, env, **kwargs)  # type: ignore[arg-type]
 
     def _setup_model(self) -> None:
         super()._setup_model()
         self._attach_penalty()
-        if self.ent_coef_learning_rate is not None and self.ent_coef_optimizer is not None:
-            fix_temperature_learning_rate(self.ent_coef_optimizer, self.ent_coef_learning_rate)
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         super().set_env(env, force_reset=force_reset)

@@ -43,12 +43,6 @@ def _sac_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
     return {key: settings[key] for key in ("learning_rate", "batch_size", "gamma", "tau", "policy_kwargs")}
 
 
-def _offline_temperature(settings: dict[str, Any]) -> dict[str, Any]:
-    """HiP3's offline temperature learning rate for MOPO's SAC (the same budget), when the preset sets one."""
-    rate = settings.get("offline_ent_coef_learning_rate")
-    return {} if rate is None else {"ent_coef_learning_rate": rate}
-
-
 def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> HiP3:
     """The HiP3 (or LS pool) of ``job``'s method with the preset's settings, its run folder ``job``'s offline artifacts."""
     settings = preset_settings(job.env_id, preset, job.overrides)  # all of it: HiP3 and the LS pool read every key
@@ -110,7 +104,7 @@ def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[
         penalty_coef=penalty,
         updates=offline_updates(settings),
         # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
-        sac_kwargs={**_sac_kwargs(settings), "tau": settings["offline_tau"], **_offline_temperature(settings)},
+        sac_kwargs={**_sac_kwargs(settings), "tau": settings["offline_tau"]},
         log_dir=os.path.join(layout.offline_dir(job), "logs"),
         seed=job.seed,
         device=device,

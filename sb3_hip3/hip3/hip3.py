@@ -168,10 +168,11 @@ class HiP3:
     :param offline_tau: MOSAIC's Polyak coefficient; a preset that scales the offline budget down scales it up by
         the same factor, so that the critics get the paper's number of target-network time constants before the
         switch (``None``: ``tau``).
-    :param offline_ent_coef_learning_rate: the offline learners' temperature learning rate (MOSAIC's
-        ``ent_coef_learning_rate``; the LS pool's SACs get it too). In N updates Adam takes alpha at most
-        ``exp(-N lr)`` below its start, so a preset that cuts the updates per vector can raise it to keep the
-        temperature's reach; ``None``: ``learning_rate``.
+    :param offline_ent_coef_learning_rate: MOSAIC's temperature learning rate (its ``ent_coef_learning_rate``). In
+        N updates Adam takes alpha at most ``exp(-N lr)`` below its start, so a preset that cuts the updates per
+        vector raises it to keep the temperature's reach; ``None``: ``learning_rate``. MOSAIC alone: its alpha is
+        capped (``max_ent_coef``) and its critics' targets carry no entropy bonus. Another offline learner (the LS
+        pool's SB3 SACs) keeps SAC's rate, as it takes none of MOSAIC's own settings.
     :param ent_coef: the online SAC temperature, always tuned: ``"auto"`` starts each policy at its offline MOSAIC
         alpha (in reward units), ``"auto_<x>"`` at x.
     :param max_ent_coef: Table 6's "Max SAC alpha": upper bound on the tuned temperature, offline (MOSAIC, in its

@@ -28,7 +28,6 @@ from stable_baselines3.common.logger import Logger, make_output_format
 
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
 from sb3_hip3.common.io import save_atomically, write_text_atomically
-from sb3_hip3.common.temperature import fix_temperature_learning_rate
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
@@ -255,10 +254,6 @@ class _OpenJob:
             self.model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
         else:
             self.model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
-        if not isinstance(self.model, MOSAIC) and "ent_coef_learning_rate" in job.mosaic_kwargs:
-            # Another learner's constructor may not take it (SB3's SAC): set on its optimizer, after a load too.
-            if self.model.ent_coef_optimizer is not None:
-                fix_temperature_learning_rate(self.model.ent_coef_optimizer, job.mosaic_kwargs["ent_coef_learning_rate"])
         self.model.set_logger(job_logger(os.path.join(job.job_dir, "logs"), job.log_formats, progress["blocks_done"] > 0))
         if progress["blocks_done"] == 0 and job.bc_steps > 0:
             _clone_behaviour(self.model, job, start_states)
