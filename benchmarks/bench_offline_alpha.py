@@ -23,6 +23,7 @@ import sys
 import numpy as np
 import pandas as pd
 import torch as th
+from bench_action_gradient import ascent_weight_rows
 from bench_critic_ascent import write_table
 from bench_pool_horizon import pool_objectives
 from bench_topk import hip3_pool_path
@@ -32,7 +33,6 @@ from sb3_hip3.benchmark.settings import preset_settings
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.data import load_dataset
 from sb3_hip3.hip3.diagnostics import pool_table
-from sb3_hip3.hip3.offline import read_job_log
 from sb3_hip3.hip3.pool import ParetoPool
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.recipes import make_pool_builder
@@ -57,12 +57,9 @@ def pool_rows(pool_path: str, env_id: str, seed: int, observations: th.Tensor) -
     model_j = pool_objectives(pool_path, env_id, [1000], 50, seed + 1)
     model_j = model_j[model_j["horizon"] == "1000"][["policy", "v1", "J_r", "J_u"]]
     rows = model_j.merge(real, on="policy")
-    offline_dir = os.path.join(os.path.dirname(pool_path), "offline")
-    alphas, actions = {}, {}
+    alphas = {row["reference"]: row["alpha_last"] for row in ascent_weight_rows(os.path.dirname(pool_path))}
+    actions = {}
     for entry in pool:
-        vector = entry.name.split("-")[0]
-        if vector not in alphas:
-            alphas[vector] = float(read_job_log(os.path.join(offline_dir, vector, "logs"))["train/ent_coef"].dropna().iloc[-1])
         model = entry.load_model("cpu", MOSAIC)
         with th.no_grad():
             actions[entry.name] = float(model.actor(observations, deterministic=True).abs().mean())

@@ -35,7 +35,6 @@ _DYNA_KEYS = (
     "real_ratio",
 )  # fmt: skip
 _OFFLINE_BUDGET_KEYS = ("n_reference_vectors", "n_global_blocks", "n_local_blocks", "block_steps")
-_MOPO_OFFLINE_KEYS = ("offline_rollout_batch_size", "offline_tau")
 _PEER_KEYS = ("policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq", "n_eval_episodes", *_OFFLINE_BUDGET_KEYS)
 #: The keys of HiP3's preset (hip3.yml) each method's jobs read, None for all: its settings hash covers these only, so
 #: an edit of HiP3's own keys does not rerun the baselines. The jobs read their settings through
@@ -45,7 +44,7 @@ METHOD_SETTINGS: dict[str, tuple[str, ...] | None] = {
     "ls_pool": None,
     "sac": _SAC_KEYS,
     "mbpo": _SAC_KEYS + _DYNA_KEYS,
-    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + _MOPO_OFFLINE_KEYS,
+    "mopo_mbpo": _SAC_KEYS + _DYNA_KEYS + _OFFLINE_BUDGET_KEYS + ("offline_rollout_batch_size", "offline_tau"),
     "d3rlpy_calql": _PEER_KEYS,
     "d3rlpy_iql": _PEER_KEYS,
 }
