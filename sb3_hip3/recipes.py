@@ -74,7 +74,8 @@ def train_mopo(
     :param rollout_length: h, the model rollouts' horizon.
     :param rollout_batch_size: parallel model rollouts (the model VecEnv's n_envs).
     :param updates: SAC gradient updates (one per model VecEnv step, so ``updates * rollout_batch_size`` model steps).
-    :param sac_kwargs: SAC's constructor arguments (learning rate, batch size, tau, network sizes ...).
+    :param sac_kwargs: MOPO's constructor arguments (learning rate, batch size, tau, network sizes, ``real_ratio``:
+        the dataset's share of each batch ...).
     :param log_dir: folder of its SB3 logs, in ``log_formats``.
     :param log_interval: SB3's, in model episodes (each only h steps long).
     """
@@ -82,6 +83,8 @@ def train_mopo(
         ensemble, dataset.observations, env_id=env_id, horizon=rollout_length, n_envs=rollout_batch_size, seed=seed
     )
     mopo = MOPO(policy, model_env, penalty_coef=penalty_coef, seed=seed, device=device, verbose=verbose, **sac_kwargs)
+    if mopo.real_ratio > 0:
+        mopo.set_dataset(dataset)
     mopo.set_logger(configure(log_dir, list(log_formats)))
     mopo.learn(updates * rollout_batch_size, log_interval=log_interval, progress_bar=progress_bar)
     return mopo

@@ -165,6 +165,62 @@ def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
     )
 
 
+def test_mopo_bounds_its_temperature_through_learning_and_save_load(tmp_path):
+    data = point_mass_dataset(500, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=2)
+    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=4, seed=0)
+    # An entropy target no 1-d action reaches drives alpha up at every update; SB3's own start is 2.0, above the bound.
+    kwargs = {"ent_coef": "auto_2.0", "target_entropy": 5.0, "learning_rate": 1e-2, "learning_starts": 32, "seed": 0}
+    mopo = MOPO("MlpPolicy", model_env, max_ent_coef=0.5, batch_size=32, device="cpu", **kwargs)
+    assert mopo.log_ent_coef.exp().item() == pytest.approx(0.5)
+    mopo.learn(400)
+    assert mopo.log_ent_coef.exp().item() == pytest.approx(0.5)
+    unbounded = MOPO("MlpPolicy", model_env, batch_size=32, device="cpu", **kwargs)
+    unbounded.learn(400)
+    assert unbounded.log_ent_coef.exp().item() > 2.0
+
+    mopo.save(tmp_path / "mopo.zip")
+    loaded = MOPO.load(tmp_path / "mopo.zip", env=model_env, device="cpu")
+    assert loaded.max_ent_coef == 0.5
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.log_ent_coef.exp().item() == pytest.approx(0.5)
+
+
+def test_mopo_mixes_its_share_of_real_transitions_into_every_batch():
+    data = point_mass_dataset(500, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=2)
+    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=4, seed=0)
+    # Real rewards of 100 and a termination on every other row: no model transition (reward -x^2 - lambda u) has either.
+    terminals = np.arange(500) % 2 == 0
+    marked = {**data, "rewards": np.full(500, 100.0, np.float32), "terminals": terminals}
+    mopo = MOPO("MlpPolicy", model_env, real_ratio=0.25, learning_starts=10_000, seed=0, device="cpu")
+    with pytest.raises(RuntimeError, match="set_dataset"):
+        mopo.replay_buffer.sample(64)
+    mopo.set_dataset(as_offline_dataset(marked))
+    mopo.learn(200)
+    batch = mopo.replay_buffer.sample(64)
+    real = batch.rewards[:, 0] == 100.0
+    assert int(real.sum()) == 16
+    # The real rows keep the dataset's terminations; the model rollouts here never terminate.
+    assert 0 < float(batch.dones[real].mean()) < 1
+    assert float(batch.dones[~real].sum()) == 0.0
+    np.testing.assert_array_equal(
+        np.isin(batch.observations[real, 0].numpy(), data["observations"][:, 0]), np.ones(16, dtype=bool)
+    )
+
+    unmixed = MOPO("MlpPolicy", model_env, device="cpu")
+    with pytest.raises(ValueError, match="mixes no real data"):
+        unmixed.set_dataset(as_offline_dataset(marked))
+    two_dims = np.zeros((500, 2), np.float32)
+    wrong_shape = {**marked, "observations": two_dims, "next_observations": two_dims}
+    with pytest.raises(ValueError, match="observations have shape"):
+        mopo.set_dataset(as_offline_dataset(wrong_shape))
+
+
 def test_mopo_needs_a_model_env():
     with pytest.raises(TypeError, match="ModelEnvVecEnv"):
         MOPO("MlpPolicy", DummyVecEnv([PointMassEnv]))

@@ -25,7 +25,7 @@ from sb3_hip3.benchmark.store import Layout, finished_twin, write_json
 from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, save_atomically
-from sb3_hip3.data import load_dataset, make_dataset
+from sb3_hip3.data import OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3
@@ -78,15 +78,13 @@ def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> None
     ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
 
 
-def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]] | None:
-    """The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``)."""
-    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
-    if job.method in ("hip3", "ls_pool"):
-        hip3 = build_hip3(job, layout, preset, device).learn_offline(dataset)
-        assert hip3.pool is not None
-        seed = evaluation_seed(job.seed)
-        return pool_table(hip3.pool, job.env_id, n_episodes=POOL_EPISODES, seed=seed, algorithm=hip3.pool_algorithm)
-    # MOPO: SAC on the penalized model env for the same number of offline updates as HiP3.
+def mopo_training_kwargs(
+    job: Job, layout: Layout, preset: str, dataset: OfflineDataset, device: str = "cpu"
+) -> dict[str, Any]:
+    """
+    :func:`~sb3_hip3.recipes.train_mopo`'s arguments for ``job``'s MOPO offline stage: MOPO's (h, lambda) for the
+    dataset, the shared ensemble read with MOPO's uncertainty, and HiP3's offline budget.
+    """
     settings = method_settings(job, preset)
     key = (env_family(job.env_id), job.dataset)
     if key not in MOPO_CONFIGS:
@@ -95,22 +93,33 @@ def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[
     ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
     # The shared model, read with the uncertainty MOPO's lambdas were tuned for (the fit does not depend on it).
     ensemble.uncertainty = MOPO_UNCERTAINTY
-    mopo = train_mopo(
-        ensemble,
-        dataset,
-        job.env_id,
-        rollout_length=horizon,
-        rollout_batch_size=settings["offline_rollout_batch_size"],
-        penalty_coef=penalty,
-        updates=offline_updates(settings),
+    return {
+        "ensemble": ensemble,
+        "dataset": dataset,
+        "env_id": job.env_id,
+        "rollout_length": horizon,
+        "rollout_batch_size": settings["offline_rollout_batch_size"],
+        "penalty_coef": penalty,
+        "updates": offline_updates(settings),
         # HiP3's offline budget, so HiP3's offline Polyak coefficient (the same ratio to Table 6's budget).
-        sac_kwargs={**_sac_kwargs(settings), "tau": settings["offline_tau"]},
-        log_dir=os.path.join(layout.offline_dir(job), "logs"),
-        seed=job.seed,
-        device=device,
+        "sac_kwargs": {**_sac_kwargs(settings), "tau": settings["offline_tau"]},
+        "log_dir": os.path.join(layout.offline_dir(job), "logs"),
+        "seed": job.seed,
+        "device": device,
         # One log row per 1,000 updates rather than SB3's one per 4 (very short) model episodes.
-        log_interval=max(1, 4_000 // horizon),
-    )
+        "log_interval": max(1, 4_000 // horizon),
+    }
+
+
+def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]] | None:
+    """The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``)."""
+    dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
+    if job.method in ("hip3", "ls_pool"):
+        hip3 = build_hip3(job, layout, preset, device).learn_offline(dataset)
+        assert hip3.pool is not None
+        seed = evaluation_seed(job.seed)
+        return pool_table(hip3.pool, job.env_id, n_episodes=POOL_EPISODES, seed=seed, algorithm=hip3.pool_algorithm)
+    mopo = train_mopo(**mopo_training_kwargs(job, layout, preset, dataset, device))
     save_atomically(mopo, os.path.join(layout.offline_dir(job), "mopo.zip"))
     return None
 

@@ -183,6 +183,74 @@ class MixedReplayBuffer(ReplayBuffer):
         return self.observations[rng.integers(end, size=n), rng.integers(self.n_envs, size=n)]
 
 
+class DatasetMixedReplayBuffer(ReplayBuffer):
+    """
+    SB3 ``ReplayBuffer`` of an offline learner's model rollouts whose ``sample`` takes ``real_ratio`` of each batch
+    from a fixed store of dataset transitions (MOPO's recipe: 5 % real data in every batch).
+
+    The dataset's true terminations are the only ones a short truncated model rollout cannot provide: without them
+    every target bootstraps, and the critic is anchored nowhere. Until :meth:`set_dataset` is called (it is not saved:
+    SB3 keeps replay buffers out of its zips), sampling refuses rather than silently dropping the real share.
+
+    :param real_ratio: fraction of each batch drawn from the dataset, in [0, 1].
+    Other parameters are ``ReplayBuffer``'s.
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+        real_ratio: float = 0.05,
+    ) -> None:
+        if not 0.0 <= real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}")
+        super().__init__(
+            buffer_size,
+            observation_space,
+            action_space,
+            device=device,
+            n_envs=n_envs,
+            optimize_memory_usage=optimize_memory_usage,
+            handle_timeout_termination=handle_timeout_termination,
+        )
+        self.real_ratio = real_ratio
+        self.dataset: ModelReplayBuffer | None = None
+
+    def set_dataset(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_observations: np.ndarray,
+        terminals: np.ndarray,
+        seed: int | None = None,
+    ) -> None:
+        """
+        The real transitions, arrays with a leading dimension N; ``actions`` as the buffer stores them (the policy's
+        [-1, 1] scale) and ``terminals`` true terminations only (a time limit bootstraps).
+        """
+        store = ModelReplayBuffer(len(observations), observations.shape[1], actions.shape[1], self.device, seed=seed)
+        store.add_batch(observations, actions, rewards, next_observations, terminals.astype(np.float32))
+        self.dataset = store
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        n_real = round(batch_size * self.real_ratio)
+        if n_real == 0:
+            return super().sample(batch_size, env=env)
+        if self.dataset is None:
+            raise RuntimeError(f"real_ratio={self.real_ratio} needs the dataset's transitions: call set_dataset first")
+        real = self.dataset.sample(n_real)
+        if n_real == batch_size:
+            return real
+        model = super().sample(batch_size - n_real, env=env)
+        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(real[:5], model[:5])))
+
+
 class DynaCallback(BaseCallback):
     """
     The Dyna loop as an SB3 callback for an off-policy learner whose replay buffer is a :class:`MixedReplayBuffer`.
