@@ -5,7 +5,7 @@ from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 
 from sb3_hip3.baselines import MBPO, LinearScalarizationPool
 from sb3_hip3.hip3 import HiP3
-from sb3_hip3.recipes import fit_ensemble, make_online_learner, make_pool_builder
+from sb3_hip3.recipes import fit_ensemble, make_online_learner, make_pool_builder, train_mopo
 
 
 def test_each_online_learner_is_the_class_its_name_says_with_the_given_settings():
@@ -34,6 +34,29 @@ def test_mopo_mbpo_starts_from_the_offline_policy_and_model():
     np.testing.assert_array_equal(
         online.predict(observations, deterministic=True)[0], offline.predict(observations, deterministic=True)[0]
     )
+
+
+def test_train_mopo_gives_a_mixing_mopo_the_dataset_and_its_settings(tmp_path):
+    dataset = as_offline_dataset(hopper_random_transitions(300, seed=0))
+    ensemble = fit_ensemble(
+        "Hopper-v4", dataset, {"n_models": 2, "n_elites": 1, "hidden_sizes": (16,)}, {"max_epochs": 2}, seed=0, device="cpu"
+    )
+    sac_kwargs = {"policy_kwargs": {"net_arch": [16]}, "batch_size": 20, "learning_starts": 5}
+    mopo = train_mopo(
+        ensemble, dataset, "Hopper-v4", rollout_length=3, rollout_batch_size=4, penalty_coef=2.0, updates=10,
+        sac_kwargs={**sac_kwargs, "real_ratio": 0.25, "max_ent_coef": 0.5}, log_dir=str(tmp_path / "logs"), seed=0,
+        device="cpu",
+    )  # fmt: skip
+    assert (mopo.penalty_coef, mopo.real_ratio, mopo.max_ent_coef, mopo.num_timesteps) == (2.0, 0.25, 0.5, 40)
+    assert mopo.replay_buffer.dataset is not None and mopo.replay_buffer.dataset.size() == 300
+    batch = mopo.replay_buffer.sample(20)
+    # The first 5 rows are real: the dataset's own transitions, rewards unpenalized.
+    np.testing.assert_array_equal(np.isin(batch.rewards[:5, 0].numpy(), dataset.rewards), np.ones(5, dtype=bool))
+    plain = train_mopo(
+        ensemble, dataset, "Hopper-v4", rollout_length=3, rollout_batch_size=4, penalty_coef=2.0, updates=10,
+        sac_kwargs=sac_kwargs, log_dir=str(tmp_path / "plain"), seed=0, device="cpu",
+    )  # fmt: skip
+    assert plain.real_ratio == 0.0 and type(plain.replay_buffer).__name__ == "ReplayBuffer"
 
 
 def test_pool_builders_by_name(tmp_path):
