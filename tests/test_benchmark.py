@@ -336,6 +336,12 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     ablation = runs.assign(method=runs["method"].map({"hip3": "hip3[with pool]", "sac": "hip3[without pool]"}))
     write_report(Layout(str(tmp_path), None, "smoke"), ablation, "smoke", "pool")
     report = open(os.path.join(tmp_path, "REPORT.md")).read()
+    assert "Why, from measurements" not in report
+    with open(os.path.join(tmp_path, "FINDINGS.md"), "w") as file:
+        file.write("The pool's best policy is deployed throughout: its copy falls within 300 steps.\n")
+    write_report(Layout(str(tmp_path), None, "smoke"), ablation, "smoke", "pool")
+    with_findings = open(os.path.join(tmp_path, "REPORT.md")).read()
+    assert with_findings.index("copy falls within 300 steps") < with_findings.index("## Budgets")
     # An ablation's verdicts are about HiP3 as the preset configures it against its variants.
     assert default_variant("k", "Hopper-v4", "mini") == "K=1" and default_variant("k", "Hopper-v4", "paper") == "K=5"
     assert default_variant("psi", "Hopper-v4", "paper") == "psi=-0.999"

@@ -209,6 +209,10 @@ def default_variant(ablation: str, env_id: str, preset: str) -> str:
     return next(iter(ABLATIONS[ablation]))
 
 
+#: The hand-written findings of a results folder, quoted in its REPORT.md.
+FINDINGS_FILE = "FINDINGS.md"
+
+
 def write_report(
     layout: Layout,
     runs: pd.DataFrame,
@@ -220,7 +224,8 @@ def write_report(
 ) -> None:
     """
     ``REPORT.md`` with the summary table (best mean per row in bold), the pools' and the switch's summaries, the
-    budgets, and a learning-curve PNG per cell.
+    preset folder's :data:`FINDINGS_FILE` when there (what the tables cannot say: why a method wins or loses, with the
+    measurements behind it), the budgets, and a learning-curve PNG per cell.
     """
     lines = [f"# Benchmark: preset `{preset}`" + (f", ablation `{ablation}`" if ablation else ""), ""]
     if command:
@@ -254,6 +259,10 @@ def write_report(
     if switch is not None and not switch.empty:
         lines += ["", "## The first online steps (`switch.csv`: mean normalized score over seeds, steps after the switch)", ""]
         lines += _plain_table(switch_summary(switch))
+    findings = os.path.join(layout.root, FINDINGS_FILE)
+    if os.path.exists(findings):
+        with open(findings) as file:
+            lines += ["", f"## Why, from measurements (`{FINDINGS_FILE}`, written by hand)", "", file.read().strip()]
     env_id = runs["env"].iloc[0] if not runs.empty else "Hopper-v4"
     preset_budget, paper_budget = budget(preset_settings(env_id, preset)), budget(preset_settings(env_id, "paper"))
     rows = (
