@@ -11,7 +11,7 @@ benchmark's evaluation seeds). Runs resume: a finished variant's ``mopo.zip`` is
 
     python benchmarks/bench_mopo_offline.py --results benchmarks/results --data-dir ../shared/datasets \\
         --preset mini --cell hopper-random --seeds 0 1 2 --work /tmp/mopo-offline \\
-        --out benchmarks/results/mopo_offline.md
+        --out benchmarks/results/mopo_offline.md [--append]
 """
 
 import argparse
@@ -30,7 +30,7 @@ from sb3_hip3.baselines import MOPO
 from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
 from sb3_hip3.benchmark.runners import mopo_training_kwargs
 from sb3_hip3.common.evaluation import evaluation_seed
-from sb3_hip3.common.io import save_atomically
+from sb3_hip3.common.io import atomic_path, save_atomically
 from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.data import load_dataset
 from sb3_hip3.hip3.diagnostics import critic_at_start
@@ -94,6 +94,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=None, help="a shorter run than the preset's offline budget")
     parser.add_argument("--work", required=True, help="folder of the variants' runs (resumed when there)")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--append", action="store_true", help="add this run's table to --out (and its rows to the csv)")
     args = parser.parse_args()
     th.set_num_threads(1)
     family, dataset_kind = args.cell.split("-", 1)
@@ -135,9 +136,13 @@ def main() -> None:
     for name in args.variants:
         score = means.loc[name, "score"]
         lines.append(f"| {name} | {score['mean']:.1f} | {np.nan_to_num(score['std']):.1f} | {len(args.seeds)} |")
-    write_table(lines, args.out, append=False)
+    write_table(lines, args.out, append=args.append)
     if args.out is not None:
-        table.to_csv(os.path.splitext(args.out)[0] + ".csv", index=False)
+        csv_path = os.path.splitext(args.out)[0] + ".csv"
+        if args.append and os.path.exists(csv_path):
+            table = pd.concat([pd.read_csv(csv_path), table], ignore_index=True)
+        with atomic_path(csv_path) as tmp:
+            table.to_csv(tmp, index=False)
 
 
 if __name__ == "__main__":
