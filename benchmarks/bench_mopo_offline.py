@@ -29,6 +29,7 @@ from bench_critic_ascent import write_table
 from sb3_hip3.baselines import MOPO
 from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
 from sb3_hip3.benchmark.runners import mopo_training_kwargs
+from sb3_hip3.benchmark.settings import method_settings, offline_updates
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path, save_atomically
 from sb3_hip3.common.scores import normalized_score
@@ -109,12 +110,14 @@ def main() -> None:
             run_dir = os.path.join(args.work, args.preset, args.cell, folder, f"seed{seed}")
             changes = VARIANTS[name] if args.updates is None else {**VARIANTS[name], "updates": args.updates}
             mopo = train_variant(job, layout, args.preset, changes, run_dir)
-            rows.append({"variant": name, "seed": seed, **variant_row(mopo, env_id, seed, run_dir)})
+            updates = changes.get("updates", offline_updates(method_settings(job, args.preset)))
+            rows.append({"variant": name, "seed": seed, "updates": updates, **variant_row(mopo, env_id, seed, run_dir)})
             print(rows[-1], flush=True)
     table = pd.DataFrame(rows)
     command = "python " + " ".join(shlex.quote(arg) for arg in sys.argv)
     lines = [
-        f"# MOPO's offline stage, {args.preset} {args.cell}: the benchmark's settings and one change at a time",
+        f"# MOPO's offline stage, {args.preset} {args.cell}, {rows[0]['updates']:,} updates: the benchmark's settings "
+        "and one change at a time",
         "",
         f"`{command}`",
         "",
