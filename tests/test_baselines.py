@@ -9,7 +9,7 @@ from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_hip3.baselines import MBPO, MOPO, LinearScalarizationPool
 from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
@@ -205,6 +205,8 @@ def test_mopo_mixes_its_share_of_real_transitions_into_every_batch():
     batch = mopo.replay_buffer.sample(64)
     real = batch.rewards[:, 0] == 100.0
     assert int(real.sum()) == 16
+    with pytest.raises(ValueError, match="VecNormalize"):
+        mopo.replay_buffer.sample(64, env=VecNormalize(model_env))
     # The real rows keep the dataset's terminations; the model rollouts here never terminate.
     assert 0 < float(batch.dones[real].mean()) < 1
     assert float(batch.dones[~real].sum()) == 0.0

@@ -188,9 +188,11 @@ class DatasetMixedReplayBuffer(ReplayBuffer):
     SB3 ``ReplayBuffer`` of an offline learner's model rollouts whose ``sample`` takes ``real_ratio`` of each batch
     from a fixed store of dataset transitions (MOPO's recipe: 5 % real data in every batch).
 
-    The dataset's true terminations are the only ones a short truncated model rollout cannot provide: without them
-    every target bootstraps, and the critic is anchored nowhere. Until :meth:`set_dataset` is called (it is not saved:
-    SB3 keeps replay buffers out of its zips), sampling refuses rather than silently dropping the real share.
+    The real rows bring the data's true rewards and terminations into every batch, which short truncated model
+    rollouts lack (measured on mini Hopper random, they do not keep MOPO's critic from diverging:
+    ``benchmarks/results/mopo_offline.md``). Until :meth:`set_dataset` is called (it is not saved: SB3 keeps replay
+    buffers out of its zips), sampling refuses rather than silently dropping the real share; so does a
+    ``VecNormalize`` env, whose statistics the stored dataset rows would miss.
 
     :param real_ratio: fraction of each batch drawn from the dataset, in [0, 1].
     Other parameters are ``ReplayBuffer``'s.
@@ -244,6 +246,8 @@ class DatasetMixedReplayBuffer(ReplayBuffer):
             return super().sample(batch_size, env=env)
         if self.dataset is None:
             raise RuntimeError(f"real_ratio={self.real_ratio} needs the dataset's transitions: call set_dataset first")
+        if env is not None:
+            raise ValueError("DatasetMixedReplayBuffer does not normalize its dataset rows: learn without VecNormalize")
         real = self.dataset.sample(n_real)
         if n_real == batch_size:
             return real
