@@ -59,6 +59,17 @@ def point_mass_dataset(n: int, seed: int) -> dict[str, np.ndarray]:
     return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
 
 
+def point_mass_model_env(n: int, max_epochs: int, n_envs: int) -> tuple[dict[str, np.ndarray], ModelEnvVecEnv]:
+    """n point-mass transitions and the 5-step model env (MOPO's) of the small ensemble fitted on them."""
+    data = point_mass_dataset(n, seed=0)
+    env = PointMassEnv()
+    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
+    ensemble.fit(data, max_epochs=max_epochs)
+    observations = data["observations"]
+    model_env = ModelEnvVecEnv(ensemble, observations, termination_fn=never_terminates, horizon=5, n_envs=n_envs, seed=0)
+    return data, model_env
+
+
 def make_mbpo(**kwargs) -> MBPO:
     defaults = {
         "termination_fn": never_terminates,
@@ -110,11 +121,8 @@ def test_mbpo_rollout_schedule():
 
 @pytest.mark.slow
 def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
-    data = point_mass_dataset(2000, seed=0)
-    env = PointMassEnv()
-    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
-    ensemble.fit(data, max_epochs=40)
-    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=10, seed=0)
+    data, model_env = point_mass_model_env(2000, max_epochs=40, n_envs=10)
+    ensemble = model_env.ensemble
     mopo = MOPO("MlpPolicy", model_env, penalty_coef=0.5, learning_starts=200, batch_size=64, seed=0, device="cpu")
     before = mean_return(mopo)
     mopo.learn(12_000)
@@ -166,11 +174,7 @@ def test_mopo_learns_offline_then_mbpo_fine_tunes(tmp_path):
 
 
 def test_mopo_bounds_its_temperature_through_learning_and_save_load(tmp_path):
-    data = point_mass_dataset(500, seed=0)
-    env = PointMassEnv()
-    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
-    ensemble.fit(data, max_epochs=2)
-    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=4, seed=0)
+    _, model_env = point_mass_model_env(500, max_epochs=2, n_envs=4)
     # An entropy target no 1-d action reaches drives alpha up at every update; SB3's own start is 2.0, above the bound.
     kwargs = {"ent_coef": "auto_2.0", "target_entropy": 5.0, "learning_rate": 1e-2, "learning_starts": 32, "seed": 0}
     mopo = MOPO("MlpPolicy", model_env, max_ent_coef=0.5, batch_size=32, device="cpu", **kwargs)
@@ -189,11 +193,7 @@ def test_mopo_bounds_its_temperature_through_learning_and_save_load(tmp_path):
 
 
 def test_mopo_mixes_its_share_of_real_transitions_into_every_batch():
-    data = point_mass_dataset(500, seed=0)
-    env = PointMassEnv()
-    ensemble = ProbabilisticEnsemble(env.observation_space, env.action_space, seed=0, **SMALL_ENSEMBLE)
-    ensemble.fit(data, max_epochs=2)
-    model_env = ModelEnvVecEnv(ensemble, data["observations"], termination_fn=never_terminates, horizon=5, n_envs=4, seed=0)
+    data, model_env = point_mass_model_env(500, max_epochs=2, n_envs=4)
     # Real rewards of 100 and a termination on every other row: no model transition (reward -x^2 - lambda u) has either.
     terminals = np.arange(500) % 2 == 0
     marked = {**data, "rewards": np.full(500, 100.0, np.float32), "terminals": terminals}

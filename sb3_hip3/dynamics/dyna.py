@@ -36,6 +36,11 @@ MIN_REAL_TRANSITIONS = 2
 EPOCH_LENGTH = 1000
 
 
+def concatenate_samples(first: ReplayBufferSamples, second: ReplayBufferSamples) -> ReplayBufferSamples:
+    """One batch of ``first``'s rows then ``second``'s (each field concatenated along the batch axis)."""
+    return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(first[:5], second[:5])))
+
+
 class ModelReplayBuffer:
     """
     D_M: a ring buffer of model transitions, filled in large batches and sampled as SB3 ``ReplayBufferSamples``.
@@ -164,7 +169,7 @@ class MixedReplayBuffer(ReplayBuffer):
         if n_real == 0:
             return model
         real = super().sample(n_real, env=env)
-        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(real[:5], model[:5])))
+        return concatenate_samples(real, model)
 
     def transitions(self) -> dict[str, np.ndarray]:
         """The stored real transitions as flat arrays (what the ensemble is retrained on)."""
@@ -252,7 +257,7 @@ class DatasetMixedReplayBuffer(ReplayBuffer):
         if n_real == batch_size:
             return real
         model = super().sample(batch_size - n_real, env=env)
-        return ReplayBufferSamples(*(th.cat([a, b]) for a, b in zip(real[:5], model[:5])))
+        return concatenate_samples(real, model)
 
 
 class DynaCallback(BaseCallback):
