@@ -1,0 +1,78 @@
+"""
+What HiP3's reference vectors steer: per reference vector of a benchmark's HiP3 pools, the normalized objectives
+``(J_r, J_u)`` and the alignment Psi its own critics last logged in training (MOSAIC's ``train/J_r``, ``train/J_u``,
+``train/psi``), and per seed the Spearman rank correlation of v1 with the critics' J_r share ``J_r / (J_r + J_u)``
+next to that of v1 with the model-rollout ``J_r`` of the pool table (``pools.csv``, what issue #11's criterion reads).
+
+Reads the offline artifacts a benchmark run left (no training).
+
+    python benchmarks/bench_steering.py --results benchmarks/results --preset mini --cell hopper-random --seeds 0 1 2 \\
+        --out benchmarks/results/steering.md
+"""
+
+import argparse
+import json
+import os
+import shlex
+import sys
+
+import pandas as pd
+from bench_critic_ascent import write_table
+
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
+
+
+def critic_objectives(offline_dir: str) -> pd.DataFrame:
+    """One row per reference vector: v1 and the last logged normalized J_r, J_u and Psi of its training."""
+    rows = []
+    for name in sorted(os.listdir(offline_dir)):
+        job_file = os.path.join(offline_dir, name, "job.json")
+        if not os.path.exists(job_file):
+            continue
+        with open(job_file) as file:
+            v1 = json.load(file)["reference_vector"][0]
+        last = pd.read_csv(os.path.join(offline_dir, name, "logs", "progress.csv")).iloc[-1]
+        rows.append({"vector": name, "v1": v1, "J_r": last["train/J_r"], "J_u": last["train/J_u"], "psi": last["train/psi"]})
+    return pd.DataFrame(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--cell", default="hopper-random")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--out", required=True, help="markdown file to write")
+    args = parser.parse_args()
+    family, kind = args.cell.split("-", 1)
+    env_id = FAMILY_ENV_IDS[family]
+    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+    pools = pd.read_csv(os.path.join(layout.root, "pools.csv"))
+    lines = [
+        f"# What the reference vectors steer ({args.preset}, {args.cell})",
+        "",
+        *__doc__.strip().splitlines()[:-3],
+        f"`{shlex.join(['python', *sys.argv])}`",
+        "",
+        "| seed | vector | v1 | critic J_r | critic J_u | critic J_r share | last Psi |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    summary = ["", "| seed | spearman(v1, critic J_r share) | spearman(v1, rollout J_r) |", "|---|---|---|"]
+    for seed in args.seeds:
+        offline = os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "offline")
+        table = critic_objectives(offline)
+        table["share"] = table.J_r / (table.J_r + table.J_u)
+        for row in table.itertuples():
+            lines.append(
+                f"| {seed} | {row.vector} | {row.v1:.2f} | {row.J_r:.2f} | {row.J_u:.2f} | {row.share:.2f} | {row.psi:.3f} |"
+            )
+        pool = pools[(pools.method == "hip3") & (pools.env == env_id) & (pools.dataset == kind) & (pools.seed == seed)]
+        summary.append(
+            f"| {seed} | {table.v1.corr(table.share, method='spearman'):.2f} | "
+            f"{pool.v1.corr(pool.J_r, method='spearman'):.2f} |"
+        )
+    write_table(lines + summary, args.out, append=False)
+
+
+if __name__ == "__main__":
+    main()
