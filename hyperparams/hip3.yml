@@ -52,6 +52,11 @@ paper: &paper
   # Not in the paper: the bandit's first observations are the top-K selection's real rollouts (topk_method 'online'),
   # cut into the choices it would hold; false: a fresh bandit (Alg. 1 line 16).
   warm_start_bandit: false
+  # Not in the paper: with keep_pool_policies, a copy's episode returns are measured on every n-th real episode only,
+  # in which it acts deterministically for its first topk_horizon steps, as its kept policy's were (0: on every
+  # episode, as it explored); deployment compares each side's last deployment_window returns.
+  deployment_test_every: 0
+  deployment_window: 10
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0

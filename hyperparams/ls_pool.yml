@@ -28,6 +28,8 @@ paper: &paper
   keep_pool_policies: false       # hip3.yml's
   bandit_horizon: 1               # hip3.yml's
   warm_start_bandit: false        # hip3.yml's
+  deployment_test_every: 0        # hip3.yml's
+  deployment_window: 10           # hip3.yml's
   bc_steps: 0                     # hip3.yml's
   pool_trainer: 'process'         # hip3.yml's; lockstep training is MOSAIC's, the LS pool's learners are SACs
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"

@@ -1062,6 +1062,93 @@ def test_an_episode_start_is_the_return_of_its_first_steps_credited_to_the_arm_t
     steps = [(1, 1.0, False), (0, 2.0, False), (0, 4.0, False), (0, 8.0, False), (1, 16.0, True)]
     # Episode 2: arm 0 begins it and it ends after 2 steps.
     steps += [(0, 1.0, False), (1, 1.0, True)]
-    measured = [start.add(arm, context, reward, end) for arm, reward, end in steps]
+    measured = []
+    for arm, reward, end in steps:
+        start.begin(arm, context)
+        measured.append(start.add(reward, end))
     assert [m for m in measured if m is not None] == [(1, 7.0), (0, 2.0)]
     assert measured[2] == (1, 7.0) and measured[6] == (0, 2.0)
+    # Every episode is measured as it was acted: none is a deployment test.
+    assert start.tested_arm is None and start.episodes == 2
+
+
+def test_only_every_nth_episode_is_measured_and_it_is_a_test_of_the_arm_that_began_it():
+    start, context = EpisodeStart(horizon=2, test_every=2), np.zeros(2)
+    # Episodes 0 and 2 are tests of the arm that began them (through their first 2 steps), episode 1 is not measured.
+    episodes = [[(1, 1.0), (1, 2.0), (1, 4.0)], [(0, 8.0), (0, 16.0)], [(0, 32.0), (0, 64.0)]]
+    measured, tested = [], []
+    for episode in episodes:
+        for t, (arm, reward) in enumerate(episode):
+            start.begin(arm, context)
+            tested.append(start.tested_arm)
+            measured.append(start.add(reward, t == len(episode) - 1))
+    assert tested == [1, 1, None, None, None, 0, 0]
+    assert [m for m in measured if m is not None] == [(1, 3.0), (0, 96.0)]
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="test_every"):
+            EpisodeStart(horizon=2, test_every=bad)
+
+
+def test_a_deployment_test_is_the_copy_acting_alone_and_deterministically_and_only_tests_are_recorded(
+    offline_hip3, monkeypatch, tmp_path
+):
+    horizon, every = 8, 2
+    settings = {
+        "keep_pool_policies": True,
+        "bandit_horizon": 3,
+        "warm_start_bandit": True,
+        "deployment_test_every": every,
+        "topk_horizon": horizon,
+    }
+    for key, value in settings.items():
+        monkeypatch.setattr(offline_hip3, key, value)
+    n_policies = TINY_HIP3["n_online_policies"]
+    acted, steps, recorded = [], [], []
+    sample, add, record = HierarchicalSAC._sample_action, EpisodeStart.add, PolicyExpansionBandit.record_return
+
+    def sample_and_compare(self, *args, **kwargs):
+        deterministic = self.predict(self._last_obs, deterministic=True)[0]
+        action, buffer_action = sample(self, *args, **kwargs)
+        tested = self.episode_start.tested_arm
+        acted.append((self.episode_start.episodes - 1, tested, self.active_arm, np.allclose(action, deterministic)))
+        return action, buffer_action
+
+    def add_and_keep(self, reward, episode_end):
+        steps.append((reward, episode_end))
+        return add(self, reward, episode_end)
+
+    def record_copies(self, arm, episode_return):
+        if arm >= n_policies:
+            recorded.append((arm, episode_return))
+        record(self, arm, episode_return)
+
+    monkeypatch.setattr(HierarchicalSAC, "_sample_action", sample_and_compare)
+    monkeypatch.setattr(EpisodeStart, "add", add_and_keep)
+    monkeypatch.setattr(PolicyExpansionBandit, "record_return", record_copies)
+    offline_hip3.finetune("Hopper-v4", total_timesteps=200, log_dir=str(tmp_path))
+    # The episodes as acted: episode index, whether the step is among its first `horizon`, the tested arm, the actor.
+    episode, t, expected = 0, 0, []
+    for (index, tested, arm, deterministic), (reward, end) in zip(acted, steps, strict=True):
+        assert index == episode
+        if episode % every == 0 and t < horizon:
+            # A test: the copy that began the episode acts alone, with its deterministic action.
+            assert tested == arm >= n_policies
+            assert deterministic
+            if t == 0:
+                expected.append([arm, 0.0, False])
+            assert expected[-1][0] == arm
+            expected[-1][1] += reward
+            expected[-1][2] = end or t == horizon - 1
+        else:
+            assert tested is None
+        episode, t = (episode + 1, 0) if end else (episode, t + 1)
+    finished = [(arm, value) for arm, value, done in expected if done]
+    assert len(finished) >= 2 and recorded == pytest.approx(finished)
+    # Outside the tests the copies explore.
+    assert not all(deterministic for _, tested, _, deterministic in acted if tested is None)
+    with pytest.raises(ValueError, match="keep_pool_policies"):
+        HiP3("Hopper-v4", deployment_test_every=2)
+    with pytest.raises(ValueError, match="deployment_test_every"):
+        HiP3("Hopper-v4", deployment_test_every=-1)
+    with pytest.raises(ValueError, match="deployment_window"):
+        HiP3("Hopper-v4", deployment_window=0)

@@ -60,6 +60,14 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "behaviour=1 to 0 over 5000": {"behaviour_anchor": 1.0, "anchor_steps": 5000},
         "behaviour=2.5": {"behaviour_anchor": 2.5},
         "behaviour=2.5 to 0 over 5000": {"behaviour_anchor": 2.5, "anchor_steps": 5000},
+        # The copy deployed on deterministic test episodes (every 2nd), the kept policy's own measure, over the last
+        # 10 or 3 of them: judged on its exploring episodes the anchored copy was deployed at 12 of 89 evaluations.
+        "behaviour=2.5, tested every 2": {"behaviour_anchor": 2.5, "deployment_test_every": 2},
+        "behaviour=2.5, tested every 2, last 3": {
+            "behaviour_anchor": 2.5,
+            "deployment_test_every": 2,
+            "deployment_window": 3,
+        },
     },
     # The online critic: plain SAC (Alg. 1 line 27) or CQL(H)'s penalty on it (CQL's own D4RL weight is 5).
     "critic": {f"critic={name}": {"conservative_coef": coef} for name, coef in (("sac", 0.0), ("cql1", 1.0), ("cql5", 5.0))},

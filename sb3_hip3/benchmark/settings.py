@@ -64,6 +64,8 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "keep_pool_policies": False,
     "bandit_horizon": 1,
     "warm_start_bandit": False,
+    "deployment_test_every": 0,
+    "deployment_window": 10,
     "bc_steps": 0,
     "pool_trainer": "process",
     "offline_ent_coef_learning_rate": None,

@@ -274,26 +274,51 @@ class HeldChoice:
 
 class EpisodeStart:
     """
-    The return of each episode's first ``horizon`` real steps (or up to its end, if sooner), undiscounted, credited
-    to the arm that acted its first step: what a deployed policy earns, as the top-K selection measures it.
+    The return of each measured episode's first ``horizon`` real steps (or up to its end, if sooner), undiscounted,
+    credited to the arm that acted its first step: what a deployed policy earns, as the top-K selection measures it.
+
+    With ``test_every`` n >= 1 only every n-th episode is measured (the first, the (n + 1)-th, ...), and it is a
+    deployment test: the arm that begins it acts alone and deterministically through the measured steps
+    (:attr:`tested_arm`), as the top-K selection's rollouts measured the kept pool policies. Why: an exploring copy's
+    episodes earn less than the same copy deployed (measured at mini,
+    Hopper random, ``benchmarks/results/mini-ablation-anchor``: exploring, a copy earned 574-594 per episode under its kept
+    policy's deterministic 618 while the deterministic copy improved), so judged on its training episodes it stays
+    undeployed.
 
     :param horizon: steps counted from each episode's start, >= 1.
+    :param test_every: 0: every episode is measured, as it was acted; n >= 1: every n-th, as a deployment test.
     """
 
-    def __init__(self, horizon: int) -> None:
+    def __init__(self, horizon: int, test_every: int = 0) -> None:
+        if isinstance(test_every, bool) or not isinstance(test_every, int | np.integer) or test_every < 0:
+            raise ValueError(f"test_every counts episodes, >= 0 (0: every episode as acted): got {test_every!r}")
         self.choice = HeldChoice(horizon, 1.0)
-        #: Whether the next step starts an episode (SB3's ``learn`` starts from a reset env).
+        self.test_every = int(test_every)
+        #: Whether the next step starts an episode (SB3's ``learn`` starts from a reset env), and episodes begun.
         self.begins = True
+        self.episodes = 0
 
-    def add(self, arm: int, context: np.ndarray, reward: float, episode_end: bool) -> tuple[int, float] | None:
+    @property
+    def tested_arm(self) -> int | None:
+        """The arm under a deployment test, while its measured steps last; else None."""
+        return self.choice.arm if self.test_every > 0 else None
+
+    def begin(self, arm: int, context: np.ndarray) -> None:
+        """Before each real step, the arm about to act in ``context``: an episode's first step may start measuring."""
+        if not self.begins:
+            return
+        if self.test_every == 0 or self.episodes % self.test_every == 0:
+            self.choice.hold(arm, context)
+        self.episodes += 1
+        self.begins = False
+
+    def add(self, reward: float, episode_end: bool) -> tuple[int, float] | None:
         """
-        One real step, acted by ``arm`` in ``context``.
+        The reward of the step :meth:`begin` announced.
 
         :return: (the arm that began the episode, its return so far) once ``horizon`` steps or the episode are over,
-            else None.
+            else None; None throughout an episode that is not measured.
         """
-        if self.begins:
-            self.choice.hold(arm, context)
         measured = self.choice.add(reward, episode_end) if self.choice.arm is not None else None
         self.begins = episode_end
         return None if measured is None else (measured[0], measured[2])
@@ -394,6 +419,10 @@ class HierarchicalSAC(SAC):
     :param episode_horizon: with a :class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`, each real episode's
         return over its first ``episode_horizon`` steps (or to its end) is recorded for the arm that acted its first
         step (:meth:`~sb3_hip3.common.bandits.PolicyExpansionBandit.record_return`); ``None``: none recorded.
+    :param deployment_test_every: with ``episode_horizon``, n >= 1: only every n-th real episode is recorded, and it is
+        a deployment test (:class:`EpisodeStart`): the copy that begins it acts alone with its deterministic action
+        for its first ``episode_horizon`` steps, which still count in the budget, are stored and train it, so its
+        return is measured as the kept policy's; 0 (default): every episode is recorded as it was acted.
     :param kwargs: SAC's arguments (learning rate, batch size, gradient_steps, replay buffer class ...); the loop
         trains after every real step, so ``train_freq`` is one step and ``learning_starts`` 0.
     """
@@ -416,6 +445,7 @@ class HierarchicalSAC(SAC):
         frozen_models: Sequence[Any] = (),
         bandit_horizon: int = 1,
         episode_horizon: int | None = None,
+        deployment_test_every: int = 0,
         **kwargs: Any,
     ) -> None:
         if uncertainty_brake < 0.0:
@@ -436,6 +466,8 @@ class HierarchicalSAC(SAC):
             raise ValueError(f"{len(frozen_models)} frozen policies for {len(arm_models)} arms: each needs a fine-tuned copy")
         if episode_horizon is not None and not isinstance(bandit, PolicyExpansionBandit):
             raise ValueError("episode_horizon records episode returns for a PolicyExpansionBandit's sides: got another bandit")
+        if deployment_test_every and episode_horizon is None:
+            raise ValueError("deployment_test_every tests the episodes episode_horizon records: set episode_horizon")
         if bandit.n_arms != len(arm_models) + len(frozen_models):
             raise ValueError(f"The bandit has {bandit.n_arms} arms for {len(arm_models) + len(frozen_models)} policies")
         first = arm_models[0]
@@ -464,7 +496,9 @@ class HierarchicalSAC(SAC):
         self.arms = [self._make_frozen_arm(model, trained[k], n_frozen + k) for k, model in enumerate(frozen_models)]
         self.arms += trained
         self.choice = HeldChoice(bandit_horizon, self.gamma)
-        self.episode_start = None if episode_horizon is None else EpisodeStart(episode_horizon)
+        self.episode_start = None if episode_horizon is None else EpisodeStart(episode_horizon, deployment_test_every)
+        #: Deployment tests finished (:class:`EpisodeStart`).
+        self.deployment_tests = 0
         #: Gradient updates each arm has received (line 27 trains only the arm that acted).
         self.arm_updates = np.zeros(len(self.arms), dtype=np.int64)
         #: Real steps each arm acted (a kept pool policy's updates go to its copy: this says who acted).
@@ -505,8 +539,12 @@ class HierarchicalSAC(SAC):
                 self.probabilities.append(self.bandit.probabilities(state))  # line 22
                 arm = self.choice.arm
                 if arm is None:
-                    arm = self.bandit.select(state)  # line 23
+                    # A deployment test keeps the arm that began its episode (not in Alg. 1; off by default).
+                    tested = None if self.episode_start is None else self.episode_start.tested_arm
+                    arm = self.bandit.select(state) if tested is None else tested  # line 23
                     self.choice.hold(arm, state)
+                if self.episode_start is not None:
+                    self.episode_start.begin(arm, state)
                 self.chosen_arms.append(arm)
                 self.select_arm(arm)
                 trained = self.trained_arm(arm)
@@ -523,10 +561,14 @@ class HierarchicalSAC(SAC):
                 finished = self.choice.add(reward, episode_end)
                 if finished is not None:
                     self.bandit.update(*finished)  # line 25
-                measured = None if self.episode_start is None else self.episode_start.add(arm, state, reward, episode_end)
+                measured = None if self.episode_start is None else self.episode_start.add(reward, episode_end)
                 if measured is not None:
                     assert isinstance(self.bandit, PolicyExpansionBandit)
                     self.bandit.record_return(*measured)
+                    if self.episode_start is not None and self.episode_start.test_every > 0:
+                        self.deployment_tests += 1
+                        self.logger.record("bandit/deployment_tests", self.deployment_tests)
+                        self.logger.record("bandit/deployment_test_return", measured[1])
                 if trained != arm:
                     self.select_arm(trained)
                 self.train(gradient_steps=self.gradient_steps, batch_size=self.batch_size)  # line 27
@@ -611,8 +653,12 @@ class HierarchicalSAC(SAC):
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
-        """SAC's action for the acting arm; a kept pool policy acts with its deterministic action, as the pool scored it."""
-        if self.arms[self.active_arm].copy_of is None:
+        """
+        SAC's action for the acting arm; a kept pool policy, and a copy under a deployment test, act with their
+        deterministic action, as the pool scored it.
+        """
+        tested = self.episode_start is not None and self.episode_start.tested_arm is not None
+        if self.arms[self.active_arm].copy_of is None and not tested:
             return super()._sample_action(learning_starts, action_noise, n_envs)
         action, _ = self.predict(self._last_obs, deterministic=True)  # type: ignore[arg-type]
         return action, self.policy.scale_action(action)

@@ -86,6 +86,8 @@ ONLINE_ARGUMENTS = frozenset(
         "keep_pool_policies",
         "bandit_horizon",
         "warm_start_bandit",
+        "deployment_test_every",
+        "deployment_window",
         "eval_freq",
         "n_eval_episodes",
     )
@@ -110,6 +112,8 @@ def _check_online_departures(
     uncertainty_brake: float,
     conservative_coef: float,
     bandit_horizon: int,
+    deployment_test_every: int,
+    deployment_window: int,
 ) -> None:
     """A clear error for each online setting outside its range (HiP3's arguments of the same names)."""
     if not 0.0 <= anchor_coef <= 1.0:
@@ -124,6 +128,10 @@ def _check_online_departures(
         raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
     if bandit_horizon < 1:
         raise ValueError(f"bandit_horizon counts real steps, >= 1: got {bandit_horizon}")
+    if deployment_test_every < 0:
+        raise ValueError(f"deployment_test_every counts real episodes, >= 0 (0: none): got {deployment_test_every}")
+    if deployment_window < 1:
+        raise ValueError(f"deployment_window counts episode returns, >= 1: got {deployment_window}")
 
 
 class HiP3:
@@ -212,6 +220,13 @@ class HiP3:
         earned more over their first ``topk_horizon`` steps than the kept policy's top-K selection rollouts
         (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`); a kept policy acts with its deterministic action,
         as the pool scored it. ``False`` (Alg. 1): K arms, deployed as fine-tuned.
+    :param deployment_test_every: with ``keep_pool_policies``, n >= 1: a copy's episode returns are measured on every
+        n-th real episode only, a deployment test in which the copy that begins it acts alone and deterministically for
+        its first ``topk_horizon`` steps (within the budget, stored and trained on as any step), so that it is
+        compared with its kept policy on like returns (:class:`~sb3_hip3.hip3.finetune.EpisodeStart`); 0: on every
+        episode, as it explored. Not in the paper.
+    :param deployment_window: each side's last this many episode returns are what deployment compares
+        (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`'s window).
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
         acts for those steps and is rewarded with their discounted return
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
@@ -289,6 +304,8 @@ class HiP3:
         keep_pool_policies: bool = False,
         bandit_horizon: int = 1,
         warm_start_bandit: bool = False,
+        deployment_test_every: int = 0,
+        deployment_window: int = 10,
         bc_steps: int = 0,
         pool_trainer: str = "process",
         eval_freq: int = 1000,
@@ -313,12 +330,21 @@ class HiP3:
         if not (kappa == "auto" or (isinstance(kappa, (int, float)) and kappa > 0)):
             raise ValueError(f"kappa must be 'auto' or a positive number, got {kappa!r}")
         _check_online_departures(
-            anchor_coef, anchor_steps, behaviour_anchor, uncertainty_brake, conservative_coef, bandit_horizon
+            anchor_coef,
+            anchor_steps,
+            behaviour_anchor,
+            uncertainty_brake,
+            conservative_coef,
+            bandit_horizon,
+            deployment_test_every,
+            deployment_window,
         )
         if warm_start_bandit and topk_method != "online":
             raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
         if keep_pool_policies and not warm_start_bandit:
             raise ValueError("keep_pool_policies judges a kept policy by its top-K rollouts: needs warm_start_bandit")
+        if deployment_test_every and not keep_pool_policies:
+            raise ValueError("deployment_test_every tests a copy against its kept pool policy: needs keep_pool_policies")
         check_executor(executor)
         if bc_steps < 0:
             raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
@@ -363,6 +389,7 @@ class HiP3:
         self.conservative_coef = conservative_coef
         self.keep_pool_policies, self.bandit_horizon = keep_pool_policies, bandit_horizon
         self.warm_start_bandit = warm_start_bandit
+        self.deployment_test_every, self.deployment_window = deployment_test_every, deployment_window
         self.bc_steps = bc_steps
         self.pool_trainer = pool_trainer
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
@@ -826,7 +853,8 @@ class HiP3:
         kwargs = {"seed": seed, **self.bandit_kwargs}
         if not self.keep_pool_policies:
             return make_bandit(self.bandit_name, n_arms, obs_dim, **kwargs)
-        return PolicyExpansionBandit(make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs))
+        policy_bandit = make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs)
+        return PolicyExpansionBandit(policy_bandit, window=self.deployment_window)
 
     def _copy_model(self, model: SAC) -> SAC:
         """An independent copy of a pool model (through its SB3 zip)."""
@@ -895,6 +923,7 @@ class HiP3:
             frozen_models=self.arm_models[:n_frozen],
             bandit_horizon=self.bandit_horizon,
             episode_horizon=self.topk_horizon if self.keep_pool_policies else None,
+            deployment_test_every=self.deployment_test_every,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),
             batch_size=self.batch_size,
