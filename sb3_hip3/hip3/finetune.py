@@ -279,11 +279,10 @@ class EpisodeStart:
 
     With ``test_every`` n >= 1 only every n-th episode is measured (the first, the (n + 1)-th, ...), and it is a
     deployment test: the arm that begins it acts alone and deterministically through the measured steps
-    (:attr:`tested_arm`), as the top-K selection's rollouts measured the kept pool policies. Why: an exploring copy's
-    episodes earn less than the same copy deployed (measured at mini,
-    Hopper random, ``benchmarks/results/mini-ablation-anchor``: exploring, a copy earned 574-594 per episode under its kept
-    policy's deterministic 618 while the deterministic copy improved), so judged on its training episodes it stays
-    undeployed.
+    (:attr:`tested_arm`), as the top-K selection's rollouts measured the kept pool policies. Why: an exploring copy
+    earns less per episode than the same copy deployed, so judged on its training episodes it stays undeployed
+    (measured at ``mini``, Hopper random: exploring, a copy earned 574-594 per episode, under its kept policy's
+    deterministic 618, while the deterministic copy improved; ``benchmarks/results/mini-ablation-anchor``).
 
     :param horizon: steps counted from each episode's start, >= 1.
     :param test_every: 0: every episode is measured, as it was acted; n >= 1: every n-th, as a deployment test.

@@ -8,7 +8,10 @@ continuing throughout (warm start). After every neighbourhood block the policy i
 job writes a checkpoint and ``progress.json``, which names the checkpoint, so that one atomic write commits a block:
 a job started again resumes after its last finished block, and no finished block or snapshot is ever redone. The
 MOSAIC replay buffer (model rollouts, cheap to regenerate) is not kept: a resumed job refills it with
-``learning_starts`` steps before its next block, which then trains as many updates as without the stop.
+``learning_starts`` steps before its next block, which then trains as many updates as without the stop. So a
+resumed job is the same algorithm, not the same random draws (the buffer, the generators): an uninterrupted job
+reproduces its pool bit for bit, a resumed one does not (measured: midi Hopper random seed 0, resumed twice, real
+returns 36-1,015 against 18-998 uninterrupted; ``benchmarks/results/mini/FINDINGS.md``).
 """
 
 import copy
