@@ -2,7 +2,10 @@
 What HiP3's reference vectors steer: per reference vector of a benchmark's HiP3 pools, the normalized objectives
 ``(J_r, J_u)`` and the alignment Psi its own critics last logged in training (MOSAIC's ``train/J_r``, ``train/J_u``,
 ``train/psi``), and per seed the Spearman rank correlation of v1 with the critics' J_r share ``J_r / (J_r + J_u)``
-next to that of v1 with the model-rollout ``J_r`` of the pool table (``pools.csv``, what issue #11's criterion reads).
+next to that of v1 with the model-rollout ``J_r`` of the pool table (``pools.csv``, what issue #11's criterion reads)
+and with its J_r share; the rank correlation of the rollout ``J_r`` with ``J_u`` (a trade-off makes it negative; on a
+terminating task a policy that survives longer in the model earns more of both); and how far a vector's own
+snapshots, ``block_steps`` updates apart, lie from each other in real return against the whole pool's range.
 
 Reads the offline artifacts a benchmark run left (no training).
 
@@ -57,7 +60,12 @@ def main() -> None:
         "| seed | vector | v1 | critic J_r | critic J_u | critic J_r share | last Psi |",
         "|---|---|---|---|---|---|---|",
     ]
-    summary = ["", "| seed | spearman(v1, critic J_r share) | spearman(v1, rollout J_r) |", "|---|---|---|"]
+    summary = [
+        "",
+        "| seed | spearman(v1, critic J_r share) | spearman(v1, rollout J_r) | spearman(v1, rollout J_r share) | "
+        "spearman(rollout J_r, J_u) | real return: median range within a vector / pool range |",
+        "|---|---|---|---|---|---|",
+    ]
     for seed in args.seeds:
         offline = os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "offline")
         table = critic_objectives(offline)
@@ -67,9 +75,15 @@ def main() -> None:
                 f"| {seed} | {row.vector} | {row.v1:.2f} | {row.J_r:.2f} | {row.J_u:.2f} | {row.share:.2f} | {row.psi:.3f} |"
             )
         pool = pools[(pools.method == "hip3") & (pools.env == env_id) & (pools.dataset == kind) & (pools.seed == seed)]
+        rollout_share = pool.J_r / (pool.J_r + pool.J_u)
+        # A snapshot is named <vector>-<phase>-<index> (sb3_hip3.hip3.offline).
+        by_vector = pool.real_return.groupby(pool.policy.str.split("-").str[0])
+        within = float((by_vector.max() - by_vector.min()).median())
         summary.append(
             f"| {seed} | {table.v1.corr(table.share, method='spearman'):.2f} | "
-            f"{pool.v1.corr(pool.J_r, method='spearman'):.2f} |"
+            f"{pool.v1.corr(pool.J_r, method='spearman'):.2f} | {pool.v1.corr(rollout_share, method='spearman'):.2f} | "
+            f"{pool.J_r.corr(pool.J_u, method='spearman'):.2f} | "
+            f"{within:.0f} / {pool.real_return.max() - pool.real_return.min():.0f} |"
         )
     write_table(lines + summary, args.out, append=False)
 
