@@ -1148,7 +1148,8 @@ def test_a_deployment_test_is_the_copy_acting_alone_and_deterministically_and_on
     assert not all(deterministic for _, tested, _, deterministic in acted if tested is None)
     with pytest.raises(ValueError, match="keep_pool_policies"):
         HiP3("Hopper-v4", deployment_test_every=2)
-    with pytest.raises(ValueError, match="deployment_test_every"):
-        HiP3("Hopper-v4", deployment_test_every=-1)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="deployment_test_every"):
+            HiP3("Hopper-v4", deployment_test_every=bad)
     with pytest.raises(ValueError, match="deployment_window"):
         HiP3("Hopper-v4", deployment_window=0)

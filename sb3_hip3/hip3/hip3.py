@@ -128,10 +128,10 @@ def _check_online_departures(
         raise ValueError(f"conservative_coef is the weight of CQL's penalty, >= 0: got {conservative_coef}")
     if bandit_horizon < 1:
         raise ValueError(f"bandit_horizon counts real steps, >= 1: got {bandit_horizon}")
-    if deployment_test_every < 0:
-        raise ValueError(f"deployment_test_every counts real episodes, >= 0 (0: none): got {deployment_test_every}")
-    if deployment_window < 1:
-        raise ValueError(f"deployment_window counts episode returns, >= 1: got {deployment_window}")
+    counts = (("deployment_test_every", deployment_test_every, 0), ("deployment_window", deployment_window, 1))
+    for name, value, least in counts:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+            raise ValueError(f"{name} counts real episodes, an integer >= {least}: got {value!r}")
 
 
 class HiP3:
