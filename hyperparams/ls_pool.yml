@@ -31,6 +31,7 @@ paper: &paper
   deployment_test_every: 0        # hip3.yml's
   deployment_window: 10           # hip3.yml's
   bc_steps: 0                     # hip3.yml's
+  snapshot_averaging: 0.0         # hip3.yml's
   pool_trainer: 'process'         # hip3.yml's; lockstep training is MOSAIC's, the LS pool's learners are SACs
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   model_fit_kwargs: "dict(max_epochs=None)"

@@ -32,7 +32,7 @@ from sb3_hip3.hip3.finetune import (
     held_choice_returns,
 )
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
-from sb3_hip3.hip3.offline import read_progress
+from sb3_hip3.hip3.offline import ActorAverage, read_progress
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
 
@@ -125,6 +125,55 @@ def test_corrupted_pool_zip_is_a_clear_error(offline_hip3, tmp_path):
         ParetoPool.load(tmp_path / "garbage.zip")
     with pytest.raises(FileNotFoundError):
         ParetoPool.load(tmp_path / "missing.zip")
+
+
+def test_an_actor_average_follows_every_optimizer_step_and_lends_its_weights_only_inside_its_block():
+    actor = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, seed=0).actor
+    start = [p.detach().clone() for p in actor.parameters()]
+    average = ActorAverage(actor, rate=0.25)
+    for _ in range(2):
+        actor.optimizer.zero_grad()
+        actor(torch.ones(4, 3), deterministic=True).square().sum().backward()
+        actor.optimizer.step()
+    # The same two steps on a twin, the average replayed by hand: bar <- 0.75 bar + 0.25 theta after each.
+    twin = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, seed=0).actor
+    expected = [s.clone() for s in start]
+    for _ in range(2):
+        twin.optimizer.zero_grad()
+        twin(torch.ones(4, 3), deterministic=True).square().sum().backward()
+        twin.optimizer.step()
+        expected = [0.75 * e + 0.25 * p.detach() for e, p in zip(expected, twin.parameters())]
+    for got, want in zip(average.average, expected):
+        torch.testing.assert_close(got, want)
+    own = [p.detach().clone() for p in actor.parameters()]
+    assert any(not torch.equal(a, b) for a, b in zip(own, average.average))
+    with average.in_place():
+        for parameter, want in zip(actor.parameters(), expected):
+            torch.testing.assert_close(parameter.detach(), want)
+    for parameter, weights in zip(actor.parameters(), own):
+        assert torch.equal(parameter.detach(), weights)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="rate"):
+            ActorAverage(actor, rate=bad)
+
+
+def test_averaged_snapshots_hold_the_average_and_training_goes_on_from_the_last_weights(tmp_path, hopper_dataset):
+    # A rate this small keeps the average at the weights the job started from: both snapshots of a vector hold
+    # (nearly) the same actor, far from the weights its training reached.
+    hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path), snapshot_averaging=1e-9, **TINY_HIP3).learn_offline(hopper_dataset)
+    for job in range(TINY_HIP3["n_reference_vectors"]):
+        folder = tmp_path / "offline" / f"ref{job}"
+        snapshots = folder / "snapshots"
+        plus, minus = (MOSAIC.load(snapshots / f"ref{job}-{side}-0.zip", device="cpu") for side in ("plus", "minus"))
+        last = MOSAIC.load(folder / read_progress(str(folder))["checkpoint"], device="cpu")
+        for a, b, trained in zip(plus.actor.parameters(), minus.actor.parameters(), last.actor.parameters()):
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+            assert (trained - a).abs().max() > 1e-3
+    assert len(hip3.pool) == TINY_HIP3["n_offline_policies"]
+    with pytest.raises(ValueError, match="snapshot_averaging"):
+        HiP3("Hopper-v4", snapshot_averaging=0.01, pool_trainer="batched")
+    with pytest.raises(ValueError, match="snapshot_averaging"):
+        HiP3("Hopper-v4", snapshot_averaging=-0.1)
 
 
 def test_interrupted_offline_run_resumes_without_redoing_snapshots(tmp_path, hopper_dataset, monkeypatch):

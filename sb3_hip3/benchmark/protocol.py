@@ -82,6 +82,13 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
     # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
     "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},
+    # Alg. 1 line 12's snapshots: the last weights, or a Polyak average of the actor over its last ~100 / ~500 steps
+    # (one vector's snapshots a block apart differ in real return about as much as the pool: pool_noise.md).
+    "snapshot": {
+        "snapshot=last": {},
+        "snapshot=averaged 0.01": {"snapshot_averaging": 0.01},
+        "snapshot=averaged 0.002": {"snapshot_averaging": 0.002},
+    },
 }
 
 

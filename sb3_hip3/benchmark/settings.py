@@ -67,6 +67,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "deployment_test_every": 0,
     "deployment_window": 10,
     "bc_steps": 0,
+    "snapshot_averaging": 0.0,
     "pool_trainer": "process",
     "offline_ent_coef_learning_rate": None,
 }

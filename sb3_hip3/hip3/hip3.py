@@ -134,6 +134,20 @@ def _check_online_departures(
             raise ValueError(f"{name} counts real episodes, an integer >= {least}: got {value!r}")
 
 
+def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str) -> None:
+    """A clear error for each setting of how the reference vectors train that is out of range or cannot combine."""
+    if bc_steps < 0:
+        raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
+    if pool_trainer not in POOL_TRAINERS:
+        raise ValueError(f"pool_trainer must be one of {POOL_TRAINERS}, got {pool_trainer!r}")
+    if not 0.0 <= snapshot_averaging <= 1.0:
+        raise ValueError(f"snapshot_averaging is the average's rate per actor step, in [0, 1]: got {snapshot_averaging}")
+    if snapshot_averaging > 0 and pool_trainer == "batched":
+        raise ValueError("snapshot_averaging follows each vector's own actor steps: use pool_trainer='process'")
+    if pool_trainer == "batched" and executor != "process":
+        raise ValueError("pool_trainer='batched' trains every reference vector in this process: use executor='process'")
+
+
 class HiP3:
     """
     Hierarchical Pareto Policy Pool (HiP3, Algorithm 1).
@@ -242,6 +256,11 @@ class HiP3:
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
         starts its policies from behaviour cloning too), on top of the offline budget.
+    :param snapshot_averaging: rate in [0, 1] of a Polyak average of each reference vector's actor weights, updated
+        after every actor step, that its snapshots hold (and are scored with) in place of the last weights, training
+        going on from the last ones (:class:`~sb3_hip3.hip3.offline.ActorAverage`); 0 (Alg. 1 line 12): the last
+        weights. Not in the paper: one vector's snapshots a block apart differ in real return about as much as the
+        whole pool (``benchmarks/results/pool_noise.md``). Needs ``pool_trainer="process"``.
     :param pool_trainer: how the reference-vector jobs train: ``"process"``, each MOSAIC alone (in its own process
         with ``n_jobs > 1``, or as a Ray task); ``"batched"``, all of them in this process, in lockstep, as one
         batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads): each vector
@@ -307,6 +326,7 @@ class HiP3:
         deployment_test_every: int = 0,
         deployment_window: int = 10,
         bc_steps: int = 0,
+        snapshot_averaging: float = 0.0,
         pool_trainer: str = "process",
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
@@ -346,12 +366,7 @@ class HiP3:
         if deployment_test_every and not keep_pool_policies:
             raise ValueError("deployment_test_every tests a copy against its kept pool policy: needs keep_pool_policies")
         check_executor(executor)
-        if bc_steps < 0:
-            raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
-        if pool_trainer not in POOL_TRAINERS:
-            raise ValueError(f"pool_trainer must be one of {POOL_TRAINERS}, got {pool_trainer!r}")
-        if pool_trainer == "batched" and executor != "process":
-            raise ValueError("pool_trainer='batched' trains every reference vector in this process: use executor='process'")
+        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, executor)
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -391,6 +406,7 @@ class HiP3:
         self.warm_start_bandit = warm_start_bandit
         self.deployment_test_every, self.deployment_window = deployment_test_every, deployment_window
         self.bc_steps = bc_steps
+        self.snapshot_averaging = snapshot_averaging
         self.pool_trainer = pool_trainer
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
@@ -585,6 +601,7 @@ class HiP3:
                 start_states_path=start_states_path,
                 bc_steps=self.bc_steps,
                 actions_path=actions_path if self.bc_steps else None,
+                snapshot_averaging=self.snapshot_averaging,
                 env_id=self.env_id,
                 n_global_blocks=self.n_global_blocks,
                 n_local_blocks=self.n_local_blocks,

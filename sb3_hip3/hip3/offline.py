@@ -14,12 +14,13 @@ reproduces its pool bit for bit, a resumed one does not (measured: midi Hopper r
 returns 36-1,015 against 18-998 uninterrupted; ``benchmarks/results/mini/FINDINGS.md``).
 """
 
+import contextlib
 import copy
 import inspect
 import json
 import os
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -63,6 +64,9 @@ class ReferenceVectorJob:
         MOSAIC's batch size and learning rate).
     :param actions_path: with ``bc_steps``, ``.npy`` of the dataset's actions in the env's units, row for row with
         the start states.
+    :param snapshot_averaging: rate in [0, 1] of a Polyak average of the actor's weights, updated after every actor
+        step (:class:`ActorAverage`), that the snapshots hold and are scored with in place of the last weights; the
+        training goes on from the last ones. 0: the snapshots are the last weights (Alg. 1 line 12).
     """
 
     index: int
@@ -85,6 +89,7 @@ class ReferenceVectorJob:
     reward_fn: RewardFn | None = None
     bc_steps: int = 0
     actions_path: str | None = None
+    snapshot_averaging: float = 0.0
     log_formats: tuple[str, ...] = ("csv",)
     seed: int | None = None
     device: str = "auto"
@@ -189,6 +194,8 @@ def run_reference_vector_jobs_in_lockstep(
     """
     if any(not issubclass(job.algorithm, MOSAIC) for job in jobs):
         raise ValueError("only MOSAIC jobs train in lockstep; run the others with run_reference_vector_job")
+    if any(job.snapshot_averaging > 0 for job in jobs):
+        raise ValueError("snapshot_averaging follows each job's own actor steps, which lockstep training does not take")
     plans = {(len(job.plan()), job.block_steps * job.rollout_batch_size) for job in jobs}
     if len(plans) > 1:
         raise ValueError(f"lockstep jobs need one plan (blocks, steps per block), got {sorted(plans)}")
@@ -260,6 +267,8 @@ class _OpenJob:
         self.model.set_logger(job_logger(os.path.join(job.job_dir, "logs"), job.log_formats, progress["blocks_done"] > 0))
         if progress["blocks_done"] == 0 and job.bc_steps > 0:
             _clone_behaviour(self.model, job, start_states)
+        # Not checkpointed: a resumed job averages from its checkpoint's weights.
+        self.average = ActorAverage(self.model.actor, job.snapshot_averaging) if job.snapshot_averaging > 0 else None
         if progress["blocks_done"] > 0:
             # The replay buffer is not checkpointed: refill it with learning_starts fresh model steps, outside the
             # next block's budget, so that a resumed block trains as many updates as an uninterrupted one (and jobs
@@ -289,11 +298,12 @@ class _OpenJob:
         model.dump_logs()
         if phase != "global":
             name = f"ref{job.index}-{phase}-{j}"
-            save_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
-            # The same start states and model noise for every snapshot (common random numbers): differences in
-            # (J_r, J_u) come from the policies, not from the draw.
-            self.eval_env.seed(None if job.seed is None else job.seed + 1)
-            objectives = model_rollout_objectives(model, self.eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
+            with contextlib.nullcontext() if self.average is None else self.average.in_place():
+                save_atomically(model, os.path.join(job.job_dir, "snapshots", f"{name}.zip"))
+                # The same start states and model noise for every snapshot (common random numbers): differences in
+                # (J_r, J_u) come from the policies, not from the draw.
+                self.eval_env.seed(None if job.seed is None else job.seed + 1)
+                objectives = model_rollout_objectives(model, self.eval_env, kappa=job.mosaic_kwargs.get("kappa", 1.5))
             progress["snapshots"].append(
                 {
                     "name": name,
@@ -314,6 +324,49 @@ class _OpenJob:
         write_text_atomically(os.path.join(job.job_dir, PROGRESS_FILE), json.dumps(progress, indent=2))
         if previous is not None:
             os.remove(os.path.join(job.job_dir, previous))
+
+
+class ActorAverage:
+    """
+    A Polyak average of an actor's weights, ``bar_theta <- (1 - rate) bar_theta + rate theta`` after every step of the
+    actor's optimizer (a step post-hook), starting from the weights it is made with.
+
+    Why (not in the paper): a reference vector's snapshots 200 model updates apart differ in real return as much as
+    the whole pool does (``benchmarks/results/pool_noise.md``), so which policy a snapshot holds is mostly where the
+    actor's oscillation stands; the average over its last ~1 / rate steps is what the vector's training converges
+    around.
+
+    :param actor: an SB3 actor with its ``optimizer``.
+    :param rate: weight of the newest weights, in (0, 1].
+    """
+
+    def __init__(self, actor: th.nn.Module, rate: float) -> None:
+        if not 0.0 < rate <= 1.0:
+            raise ValueError(f"rate must be in (0, 1], got {rate}")
+        self.rate = rate
+        self.parameters = list(actor.parameters())
+        self.average = [parameter.detach().clone() for parameter in self.parameters]
+        optimizer: th.optim.Optimizer = actor.optimizer  # type: ignore[assignment]
+        self.hook = optimizer.register_step_post_hook(self)
+
+    @th.no_grad()
+    def __call__(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        for average, parameter in zip(self.average, self.parameters):
+            average.lerp_(parameter, self.rate)
+
+    @contextlib.contextmanager
+    def in_place(self) -> Iterator[None]:
+        """The actor holds the averaged weights inside the block, its own again after it."""
+        with th.no_grad():
+            own = [parameter.detach().clone() for parameter in self.parameters]
+            for parameter, average in zip(self.parameters, self.average):
+                parameter.copy_(average)
+        try:
+            yield
+        finally:
+            with th.no_grad():
+                for parameter, weights in zip(self.parameters, own):
+                    parameter.copy_(weights)
 
 
 def _clone_behaviour(model: SAC, job: ReferenceVectorJob, observations: np.ndarray) -> None:
@@ -345,6 +398,7 @@ def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str
 #: describe the same job. ``penalty_coef``: the LS pool's flag before ``algorithm`` and ``reward_fn``.
 _NEUTRAL_FIELDS: dict[str, Any] = {
     "bc_steps": 0,
+    "snapshot_averaging": 0.0,
     "algorithm": f"{MOSAIC.__module__}.{MOSAIC.__qualname__}",
     "reward_fn": None,
     "penalty_coef": None,
