@@ -1195,6 +1195,12 @@ def test_a_deployment_test_is_the_copy_acting_alone_and_deterministically_and_on
     assert len(finished) >= 2 and recorded == pytest.approx(finished)
     # Outside the tests the copies explore.
     assert not all(deterministic for _, tested, _, deterministic in acted if tested is None)
+    # Each evaluation records which arms deployment acted with: at the switch only the kept policies (no copy has a
+    # return yet), in every state of the evaluation's episodes.
+    first = offline_hip3.evaluations[0]
+    steps = [first[f"arm{arm}_steps"] for arm in range(2 * n_policies)]
+    assert sum(steps[n_policies:]) == 0 and sum(steps) >= TINY_HIP3["n_eval_episodes"]
+    assert all(f"arm{2 * n_policies - 1}_steps" in record for record in offline_hip3.evaluations)
     with pytest.raises(ValueError, match="keep_pool_policies"):
         HiP3("Hopper-v4", deployment_test_every=2)
     for bad in (-1, 1.5):

@@ -38,7 +38,9 @@ class EvaluationCallback(BaseCallback):
     :param env_id: id or family the normalized score refers to.
     :param eval_freq: steps between evaluations, in units of ``online_steps``.
     :param n_eval_episodes: episodes per evaluation (PROTOCOL.md: 10).
-    :param policy: what acts (anything with SB3's ``predict``); default: the learner itself.
+    :param policy: what acts (anything with SB3's ``predict``); default: the learner itself. One that counts the
+        states each of its arms acted in (``predicted_arm_steps``, an int array, as :class:`~sb3_hip3.HiP3`) has the
+        evaluation's counts recorded and logged too (``arm<k>_steps``, ``eval/arm<k>_steps``).
     :param step_offset: real steps spent before this learner started (e.g. HiP3's top-K rollouts), added to its
         ``num_timesteps`` so that ``online_steps`` counts the whole budget.
     :param steps_per_call: learner timesteps per ``online_steps`` unit (a model VecEnv's n_envs, for MOSAIC).
@@ -87,17 +89,26 @@ class EvaluationCallback(BaseCallback):
         if self.eval_seed is not None:
             # evaluate_policy's own reset then continues from this seeded RNG state: the same episodes every time.
             self.eval_env.reset(seed=self.eval_seed)
+        counts_before = np.array(getattr(policy, "predicted_arm_steps", []), dtype=np.int64)
         returns, _ = evaluate_policy(
             policy, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
         mean_return = float(np.mean(returns))
-        record = {
+        record: dict[str, Any] = {
             "online_steps": self.online_steps,
             "learner_steps": self.learner_steps,
             "return": mean_return,
             "return_std": float(np.std(returns)),
             "normalized_score": float(normalized_score(self.env_id, mean_return)),
         }
+        if hasattr(policy, "predicted_arm_steps"):
+            # What deployment acted with: which arms, in how many of the evaluation's states.
+            counts = np.asarray(policy.predicted_arm_steps, dtype=np.int64)
+            before = np.zeros_like(counts)
+            before[: len(counts_before)] = counts_before[: len(counts)]
+            for arm, steps in enumerate((counts - before).tolist()):
+                record[f"arm{arm}_steps"] = steps
+                self.logger.record(f"eval/arm{arm}_steps", steps)
         self.records.append(record)
         self.logger.record("eval/mean_reward", mean_return)
         self.logger.record("eval/normalized_score", record["normalized_score"])

@@ -434,6 +434,8 @@ class HiP3:
         self.bandit_probabilities = np.zeros((0, 0))
         #: Gradient updates each online policy received in the last :meth:`finetune`.
         self.arm_updates = np.zeros(0, dtype=np.int64)
+        #: States :meth:`predict` has acted in, per arm (which policy deployment used: a kept one or its copy).
+        self.predicted_arm_steps = np.zeros(0, dtype=np.int64)
         self.topk_steps = 0
         self._tie_breaker = np.random.default_rng(seed)
 
@@ -980,11 +982,6 @@ class HiP3:
             actions[rows] = model.predict(observations[rows], deterministic=deterministic or arm < n_kept)[0]
         return actions
 
-    def _hierarchical_actions(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
-        """Each state's action from the policy the bandit rates highest there (the model rollouts' actor)."""
-        observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
-        return self._arm_actions(observations, self._bandit_arms(observations, deterministic), deterministic)
-
     def _rollout_actions(self, observations: np.ndarray) -> np.ndarray:
         """The model rollouts' actions: the bandit's policy per state, sampled, acting as fine-tuning does (a copy)."""
         observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
@@ -1022,7 +1019,7 @@ class HiP3:
         single = observation.ndim == len(self.observation_space.shape)
         observations = np.asarray(observation, dtype=np.float32).reshape(-1, *self.observation_space.shape)
         if self.bandit_horizon == 1:
-            actions, next_state = self._hierarchical_actions(observations, deterministic), None
+            arms, next_state = self._bandit_arms(observations, deterministic), None
         else:
             n = len(observations)
             arms, left = (np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)) if state is None else state
@@ -1033,8 +1030,11 @@ class HiP3:
             if choose.any():
                 arms[choose] = self._bandit_arms(observations[choose], deterministic)
                 left[choose] = self.bandit_horizon
-            actions = self._arm_actions(observations, arms, deterministic)
             next_state = (arms, left - 1)
+        actions = self._arm_actions(observations, arms, deterministic)
+        if len(self.predicted_arm_steps) != len(self.arm_models):
+            self.predicted_arm_steps = np.zeros(len(self.arm_models), dtype=np.int64)
+        self.predicted_arm_steps += np.bincount(arms, minlength=len(self.arm_models))
         return (actions[0] if single else actions), next_state
 
     # ================================================================== persistence
