@@ -7,7 +7,8 @@ and with its J_r share; the rank correlation of the rollout ``J_r`` with ``J_u``
 terminating task a policy that survives longer in the model earns more of both); and how far a vector's own
 snapshots, ``block_steps`` updates apart, lie from each other in real return against the whole pool's range.
 
-Reads the offline artifacts a benchmark run left (no training).
+Reads the offline artifacts a benchmark run left (no training); ``--ablation`` / ``--variant`` read an ablation's
+variant (its results root ``<preset>-ablation-<name>``), each ``--variant`` a table of its own.
 
     python benchmarks/bench_steering.py --results benchmarks/results --preset mini --cell hopper-random --seeds 0 1 2 \\
         --out benchmarks/results/steering.md
@@ -22,7 +23,7 @@ import sys
 import pandas as pd
 from bench_critic_ascent import write_table
 
-from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
+from sb3_hip3.benchmark import ABLATIONS, FAMILY_ENV_IDS, Job, Layout
 
 
 def critic_objectives(offline_dir: str) -> pd.DataFrame:
@@ -45,17 +46,41 @@ def main() -> None:
     parser.add_argument("--preset", default="mini")
     parser.add_argument("--cell", default="hopper-random")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--ablation", choices=sorted(ABLATIONS), help="read this ablation's variants")
+    parser.add_argument("--variant", nargs="+", default=[""], help="with --ablation: the variants to read")
     parser.add_argument("--out", required=True, help="markdown file to write")
     args = parser.parse_args()
     family, kind = args.cell.split("-", 1)
     env_id = FAMILY_ENV_IDS[family]
-    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+    root = args.preset if args.ablation is None else f"{args.preset}-ablation-{args.ablation}"
+    layout = Layout(os.path.join(args.results, root), None, args.preset)
     pools = pd.read_csv(os.path.join(layout.root, "pools.csv"))
     lines = [
-        f"# What the reference vectors steer ({args.preset}, {args.cell})",
+        f"# What the reference vectors steer ({root}, {args.cell})",
         "",
         *__doc__.strip().splitlines()[:-3],
         f"`{shlex.join(['python', *sys.argv])}`",
+    ]
+    for variant in args.variant:
+        overrides = () if args.ablation is None else tuple(ABLATIONS[args.ablation][variant].items())
+        method = "hip3" if not variant else f"hip3[{variant}]"
+        lines += steering_tables(layout, pools, env_id, kind, args.seeds, method, overrides)
+    write_table(lines, args.out, append=False)
+
+
+def steering_tables(
+    layout: Layout,
+    pools: pd.DataFrame,
+    env_id: str,
+    kind: str,
+    seeds: list[int],
+    method: str,
+    overrides: tuple[tuple[str, object], ...],
+) -> list[str]:
+    """The per-vector table and the per-seed summary of one method (``hip3`` or an ablation's ``hip3[variant]``)."""
+    lines = [
+        "",
+        f"## {method}",
         "",
         "| seed | vector | v1 | critic J_r | critic J_u | critic J_r share | last Psi |",
         "|---|---|---|---|---|---|---|",
@@ -66,15 +91,15 @@ def main() -> None:
         "spearman(rollout J_r, J_u) | real return: median range within a vector / pool range |",
         "|---|---|---|---|---|---|",
     ]
-    for seed in args.seeds:
-        offline = os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "offline")
+    for seed in seeds:
+        offline = os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed, overrides=overrides)), "offline")
         table = critic_objectives(offline)
         table["share"] = table.J_r / (table.J_r + table.J_u)
         for row in table.itertuples():
             lines.append(
                 f"| {seed} | {row.vector} | {row.v1:.2f} | {row.J_r:.2f} | {row.J_u:.2f} | {row.share:.2f} | {row.psi:.3f} |"
             )
-        pool = pools[(pools.method == "hip3") & (pools.env == env_id) & (pools.dataset == kind) & (pools.seed == seed)]
+        pool = pools[(pools.method == method) & (pools.env == env_id) & (pools.dataset == kind) & (pools.seed == seed)]
         rollout_share = pool.J_r / (pool.J_r + pool.J_u)
         # A snapshot is named <vector>-<phase>-<index> (sb3_hip3.hip3.offline).
         by_vector = pool.real_return.groupby(pool.policy.str.split("-").str[0])
@@ -85,7 +110,7 @@ def main() -> None:
             f"{pool.J_r.corr(pool.J_u, method='spearman'):.2f} | "
             f"{within:.0f} / {pool.real_return.max() - pool.real_return.min():.0f} |"
         )
-    write_table(lines + summary, args.out, append=False)
+    return lines + summary
 
 
 if __name__ == "__main__":
