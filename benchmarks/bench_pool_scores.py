@@ -1,0 +1,69 @@
+"""
+Each pool policy alone, scored as the benchmark scores a deployed policy: the task's env (``same`` or ``novel``), the
+run's evaluation seed, ``n_eval_episodes`` deterministic episodes, the D4RL normalized score. A HiP3 run's
+evaluations act with the kept pool policies until a copy is deployed, so a constant evaluation score that equals
+one policy's score here names the policy deployment chose (runs before the evaluations' arm counts).
+
+Reads the pools a benchmark run left (no training).
+
+    python benchmarks/bench_pool_scores.py --results benchmarks/results --preset midi --cell hopper-random \\
+        --task novel --seeds 0 --out benchmarks/results/pool_scores-midi.md
+"""
+
+import argparse
+import os
+import shlex
+import sys
+
+import gymnasium as gym
+from bench_critic_ascent import write_table
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
+from sb3_hip3.common.evaluation import evaluation_seed
+from sb3_hip3.common.scores import normalized_score
+from sb3_hip3.envs import novel_env_id
+from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hyperparameters import load_hyperparams
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
+    parser.add_argument("--preset", default="mini")
+    parser.add_argument("--cell", default="hopper-random")
+    parser.add_argument("--task", choices=("same", "novel"), default="same")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--out", required=True, help="markdown file to write")
+    args = parser.parse_args()
+    family, kind = args.cell.split("-", 1)
+    env_id = FAMILY_ENV_IDS[family]
+    task_env = env_id if args.task == "same" else novel_env_id(env_id)
+    n_episodes = int(load_hyperparams("hip3", env_id, preset=args.preset)["n_eval_episodes"])
+    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+    lines = [
+        f"# Each pool policy alone, scored as a deployed policy ({args.preset}, {args.cell}, {args.task} task)",
+        "",
+        *__doc__.strip().splitlines()[:-3],
+        f"`{shlex.join(['python', *sys.argv])}`",
+        "",
+        "| seed | policy | v1 | return | normalized score |",
+        "|---|---|---|---|---|",
+    ]
+    for seed in args.seeds:
+        pool = ParetoPool.load(os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "pool.zip"))
+        env = Monitor(gym.make(task_env))
+        for entry in pool:
+            model = entry.load_model("cpu", HiP3.pool_algorithm)
+            # As EvaluationCallback: the env reseeded once, the episodes continuing from that RNG state.
+            env.reset(seed=evaluation_seed(seed))
+            mean_return, _ = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
+            score = float(normalized_score(env_id, float(mean_return)))
+            lines.append(f"| {seed} | {entry.name} | {entry.reference_vector[0]:.2f} | {mean_return:.0f} | {score:.1f} |")
+        env.close()
+    write_table(lines, args.out, append=False)
+
+
+if __name__ == "__main__":
+    main()
