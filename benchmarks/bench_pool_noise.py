@@ -14,18 +14,15 @@ Reads the pools a benchmark run left (no training).
 """
 
 import argparse
-import os
-import shlex
-import sys
 
 import gymnasium as gym
 import numpy as np
 from bench_critic_ascent import write_table
+from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
 
-from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
 from sb3_hip3.benchmark.runners import POOL_EPISODES
 from sb3_hip3.common.evaluation import evaluation_seed
-from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hip3 import HiP3
 
 
 def episode_returns(model: HiP3, env: gym.Env, n_episodes: int, seed: int) -> np.ndarray:
@@ -44,24 +41,15 @@ def episode_returns(model: HiP3, env: gym.Env, n_episodes: int, seed: int) -> np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
-    parser.add_argument("--preset", default="mini")
-    parser.add_argument("--cell", default="hopper-random")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    add_cell_arguments(parser)
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--out", required=True, help="markdown file to write")
     args = parser.parse_args()
     if args.episodes < POOL_EPISODES:
         parser.error(f"--episodes must be at least pools.csv's {POOL_EPISODES}")
-    family, kind = args.cell.split("-", 1)
-    env_id = FAMILY_ENV_IDS[family]
-    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
-    env = gym.make(env_id)
+    cell = parse_cell(args)
+    env = gym.make(cell.env_id)
     lines = [
-        f"# Evaluation noise of the pools' real returns ({args.preset}, {args.cell})",
-        "",
-        *__doc__.strip().splitlines()[:-3],
-        f"`{shlex.join(['python', *sys.argv])}`",
+        *markdown_head(f"Evaluation noise of the pools' real returns ({args.preset}, {args.cell})", __doc__),
         "",
         f"| seed | policy | v1 | mean of {POOL_EPISODES} | mean of {args.episodes} | std per episode | "
         f"SE of a {POOL_EPISODES}-episode mean |",
@@ -74,7 +62,7 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     for seed in args.seeds:
-        pool = ParetoPool.load(os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "pool.zip"))
+        pool = cell.pool(seed)
         first = evaluation_seed(seed)
         assert first is not None
         means, errors, long_means, vectors = [], [], [], []

@@ -11,48 +11,38 @@ Reads the pools a benchmark run left (no training).
 """
 
 import argparse
-import os
-import shlex
-import sys
 
 import gymnasium as gym
 from bench_critic_ascent import write_table
+from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.scores import normalized_score
 from sb3_hip3.envs import novel_env_id
-from sb3_hip3.hip3 import HiP3, ParetoPool
+from sb3_hip3.hip3 import HiP3
 from sb3_hip3.hyperparameters import load_hyperparams
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
-    parser.add_argument("--preset", default="mini")
-    parser.add_argument("--cell", default="hopper-random")
+    add_cell_arguments(parser)
     parser.add_argument("--task", choices=("same", "novel"), default="same")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--out", required=True, help="markdown file to write")
     args = parser.parse_args()
-    family, kind = args.cell.split("-", 1)
-    env_id = FAMILY_ENV_IDS[family]
+    cell = parse_cell(args)
+    env_id = cell.env_id
     task_env = env_id if args.task == "same" else novel_env_id(env_id)
     n_episodes = int(load_hyperparams("hip3", env_id, preset=args.preset)["n_eval_episodes"])
-    layout = Layout(os.path.join(args.results, args.preset), None, args.preset)
+    title = f"Each pool policy alone, scored as a deployed policy ({args.preset}, {args.cell}, {args.task} task)"
     lines = [
-        f"# Each pool policy alone, scored as a deployed policy ({args.preset}, {args.cell}, {args.task} task)",
-        "",
-        *__doc__.strip().splitlines()[:-3],
-        f"`{shlex.join(['python', *sys.argv])}`",
+        *markdown_head(title, __doc__),
         "",
         "| seed | policy | v1 | return | normalized score |",
         "|---|---|---|---|---|",
     ]
     for seed in args.seeds:
-        pool = ParetoPool.load(os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed)), "pool.zip"))
+        pool = cell.pool(seed)
         env = Monitor(gym.make(task_env))
         for entry in pool:
             model = entry.load_model("cpu", HiP3.pool_algorithm)

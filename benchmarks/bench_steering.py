@@ -17,13 +17,12 @@ variant (its results root ``<preset>-ablation-<name>``), each ``--variant`` a ta
 import argparse
 import json
 import os
-import shlex
-import sys
 
 import pandas as pd
 from bench_critic_ascent import write_table
+from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
 
-from sb3_hip3.benchmark import ABLATIONS, FAMILY_ENV_IDS, Job, Layout
+from sb3_hip3.benchmark import ABLATIONS
 
 
 def critic_objectives(offline_dir: str) -> pd.DataFrame:
@@ -42,40 +41,23 @@ def critic_objectives(offline_dir: str) -> pd.DataFrame:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", required=True, help="a benchmark results root holding the cell's artifacts")
-    parser.add_argument("--preset", default="mini")
-    parser.add_argument("--cell", default="hopper-random")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    add_cell_arguments(parser)
     parser.add_argument("--ablation", choices=sorted(ABLATIONS), help="read this ablation's variants")
     parser.add_argument("--variant", nargs="+", default=[""], help="with --ablation: the variants to read")
-    parser.add_argument("--out", required=True, help="markdown file to write")
     args = parser.parse_args()
-    family, kind = args.cell.split("-", 1)
-    env_id = FAMILY_ENV_IDS[family]
     root = args.preset if args.ablation is None else f"{args.preset}-ablation-{args.ablation}"
-    layout = Layout(os.path.join(args.results, root), None, args.preset)
-    pools = pd.read_csv(os.path.join(layout.root, "pools.csv"))
-    lines = [
-        f"# What the reference vectors steer ({root}, {args.cell})",
-        "",
-        *__doc__.strip().splitlines()[:-3],
-        f"`{shlex.join(['python', *sys.argv])}`",
-    ]
+    cell = parse_cell(args, root)
+    pools = pd.read_csv(os.path.join(cell.layout.root, "pools.csv"))
+    lines = markdown_head(f"What the reference vectors steer ({root}, {args.cell})", __doc__)
     for variant in args.variant:
         overrides = () if args.ablation is None else tuple(ABLATIONS[args.ablation][variant].items())
         method = "hip3" if not variant else f"hip3[{variant}]"
-        lines += steering_tables(layout, pools, env_id, kind, args.seeds, method, overrides)
+        lines += steering_tables(cell, pools, args.seeds, method, overrides)
     write_table(lines, args.out, append=False)
 
 
 def steering_tables(
-    layout: Layout,
-    pools: pd.DataFrame,
-    env_id: str,
-    kind: str,
-    seeds: list[int],
-    method: str,
-    overrides: tuple[tuple[str, object], ...],
+    cell: Cell, pools: pd.DataFrame, seeds: list[int], method: str, overrides: tuple[tuple[str, object], ...]
 ) -> list[str]:
     """The per-vector table and the per-seed summary of one method (``hip3`` or an ablation's ``hip3[variant]``)."""
     lines = [
@@ -92,14 +74,15 @@ def steering_tables(
         "|---|---|---|---|---|---|",
     ]
     for seed in seeds:
-        offline = os.path.join(layout.offline_dir(Job("offline", "hip3", env_id, kind, seed, overrides=overrides)), "offline")
+        offline = os.path.join(cell.offline_dir(seed, overrides), "offline")
         table = critic_objectives(offline)
         table["share"] = table.J_r / (table.J_r + table.J_u)
         for row in table.itertuples():
             lines.append(
                 f"| {seed} | {row.vector} | {row.v1:.2f} | {row.J_r:.2f} | {row.J_u:.2f} | {row.share:.2f} | {row.psi:.3f} |"
             )
-        pool = pools[(pools.method == method) & (pools.env == env_id) & (pools.dataset == kind) & (pools.seed == seed)]
+        in_cell = (pools.env == cell.env_id) & (pools.dataset == cell.kind)
+        pool = pools[in_cell & (pools.method == method) & (pools.seed == seed)]
         rollout_share = pool.J_r / (pool.J_r + pool.J_u)
         # A snapshot is named <vector>-<phase>-<index> (sb3_hip3.hip3.offline).
         by_vector = pool.real_return.groupby(pool.policy.str.split("-").str[0])
