@@ -57,6 +57,9 @@ paper: &paper
   # episode, as it explored); deployment compares each side's last deployment_window returns.
   deployment_test_every: 0
   deployment_window: 10
+  # Not in the paper: with keep_pool_policies, deployment acts with the bandit's choice per state ('bandit', Alg. 1)
+  # or in every state with the one policy whose deployed side has the best recent episode returns ('returns').
+  deployment_choice: 'bandit'
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0

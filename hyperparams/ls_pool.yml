@@ -30,6 +30,7 @@ paper: &paper
   warm_start_bandit: false        # hip3.yml's
   deployment_test_every: 0        # hip3.yml's
   deployment_window: 10           # hip3.yml's
+  deployment_choice: 'bandit'     # hip3.yml's
   bc_steps: 0                     # hip3.yml's
   snapshot_averaging: 0.0         # hip3.yml's
   pool_trainer: 'process'         # hip3.yml's; lockstep training is MOSAIC's, the LS pool's learners are SACs

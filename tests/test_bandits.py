@@ -326,6 +326,40 @@ def test_policy_expansion_probabilities_split_each_policys_probability_between_i
     assert ((probabilities[:, :3] == 0.0) | (probabilities[:, 3:] == 0.0)).all()
 
 
+def test_policy_expansion_deployed_on_returns_acts_everywhere_with_the_policy_whose_deployed_side_earned_most():
+    bandit, rng = _expansion(n_policies=3, deploy="returns"), np.random.default_rng(3)
+    for _ in range(30):
+        bandit.update(int(rng.integers(6)), rng.normal(size=3), float(rng.normal()))
+    contexts = rng.normal(size=(4, 3))
+    # No episode return yet: the policy bandit's choice per state, every policy as kept.
+    assert bandit.best_policy() is None
+    np.testing.assert_allclose(bandit.probabilities(contexts)[:, :3], bandit.policy_bandit.probabilities(contexts))
+    # Kept sides (the selection's rollouts): policy 1 earned most.
+    for policy, episode_return in enumerate((50.0, 80.0, 60.0)):
+        bandit.record_return(policy, episode_return)
+    assert bandit.best_policy() == 1
+    np.testing.assert_array_equal(bandit.probabilities(contexts), np.tile(np.eye(6)[1], (4, 1)))
+    # Policy 2's copy passes its kept side and policy 1's: policy 2 deployed as its copy, in every state.
+    bandit.record_return(5, 90.0)
+    assert bandit.best_policy() == 2
+    np.testing.assert_array_equal(bandit.probabilities(contexts), np.tile(np.eye(6)[5], (4, 1)))
+    # A copy that earns less than its kept side is not deployed, however much more than the others it earns.
+    bandit.record_return(3, 45.0)
+    assert bandit.deployed_sides()[0] == 0 and bandit.best_policy() == 2
+    # Fine-tuning still follows the policy bandit.
+    np.testing.assert_array_equal(bandit.policy_probabilities(contexts), bandit.policy_bandit.probabilities(contexts))
+    assert bandit.select(contexts[0]) == bandit.policy_bandit.select(contexts[0]) + 3
+    # Deployed on the bandit (the default), the same returns leave the choice per state to the policy bandit.
+    per_state = _expansion(n_policies=3)
+    per_state.load_state_dict(bandit.state_dict())
+    np.testing.assert_allclose(
+        per_state.probabilities(contexts)[:, :3] + per_state.probabilities(contexts)[:, 3:],
+        per_state.policy_bandit.probabilities(contexts),
+    )
+    with pytest.raises(ValueError, match="deploy"):
+        _expansion(deploy="best")
+
+
 def test_policy_expansion_state_dict_round_trip_gives_identical_futures():
     bandit, rng = _expansion(n_policies=2), np.random.default_rng(2)
     for _ in range(20):

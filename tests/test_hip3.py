@@ -1003,6 +1003,51 @@ def test_kept_pool_policies_act_unchanged_and_train_their_fine_tuned_copies(offl
     assert any(not torch.equal(a, b) for a, b in zip(trained.policy.actor.parameters(), frozen.policy.actor.parameters()))
 
 
+def test_deployed_on_returns_hip3_acts_with_one_policy_everywhere_while_fine_tuning_follows_the_bandit(
+    offline_hip3, monkeypatch, tmp_path
+):
+    n_policies = TINY_HIP3["n_online_policies"]
+    for key, value in (("keep_pool_policies", True), ("warm_start_bandit", True), ("deployment_choice", "returns")):
+        monkeypatch.setattr(offline_hip3, key, value)
+        monkeypatch.setitem(offline_hip3.config, key, value)
+    offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
+    bandit = offline_hip3.bandit
+    assert isinstance(bandit, PolicyExpansionBandit) and bandit.deploy == "returns"
+    # Every evaluation acted with one arm in all its states; the first, at the switch, with the kept policy of the
+    # best selection rollout (arm 0: the top-K are in the selection's order, and no copy has a return yet).
+    for record in offline_hip3.evaluations:
+        assert sum(record[f"arm{arm}_steps"] > 0 for arm in range(2 * n_policies)) == 1
+    assert offline_hip3.evaluations[0]["arm0_steps"] > 0
+    # Now: the policy with the best deployed side, on whichever side that is, in every state.
+    best = bandit.best_policy()
+    deployed = best + n_policies * int(bandit.deployed_sides()[best])
+    observations = np.stack([gym.make("Hopper-v4").reset(seed=s)[0] for s in range(8)]).astype(np.float32)
+    before = offline_hip3.predicted_arm_steps.copy()
+    actions, _ = offline_hip3.predict(observations, deterministic=True)
+    np.testing.assert_array_equal(actions, offline_hip3.arm_models[deployed].predict(observations, deterministic=True)[0])
+    np.testing.assert_array_equal(offline_hip3.predicted_arm_steps - before, 8 * np.eye(2 * n_policies, dtype=int)[deployed])
+    # The model rollouts act as fine-tuning does: the policy bandit's choice per state, as a copy.
+    chosen, acted, arm_actions = np.arange(8) % n_policies, [], offline_hip3._arm_actions
+
+    def record_arms(obs, arms, deterministic):
+        acted.append(arms)
+        return arm_actions(obs, arms, deterministic)
+
+    with monkeypatch.context() as spies:
+        spies.setattr(bandit, "policy_probabilities", lambda contexts: np.eye(n_policies)[chosen])
+        spies.setattr(offline_hip3, "_arm_actions", record_arms)
+        offline_hip3._rollout_actions(observations)
+    np.testing.assert_array_equal(acted[-1], chosen + n_policies)
+    offline_hip3.save(tmp_path / "hip3.zip")
+    loaded = HiP3.load(tmp_path / "hip3.zip", device="cpu")
+    assert loaded.bandit.deploy == "returns"
+    np.testing.assert_array_equal(loaded.predict(observations)[0], actions)
+    with pytest.raises(ValueError, match="keep_pool_policies"):
+        HiP3("Hopper-v4", deployment_choice="returns")
+    with pytest.raises(ValueError, match="deployment_choice"):
+        HiP3("Hopper-v4", keep_pool_policies=True, warm_start_bandit=True, deployment_choice="best")
+
+
 def test_the_online_learner_builds_no_policy_of_its_own():
     arms = [SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16]}, seed=seed) for seed in (0, 1)]
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])

@@ -36,7 +36,12 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
             for name in ("best", "ucb", "ucb_tuned", "exp_weight")
         },
     },
-    "k": {f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
+    # With K > 1 the bandit also chooses which kept policy deployment acts with, learned from what the copies earn;
+    # "deployed on returns" acts with the policy whose kept side (or deployed copy) earned the most per episode.
+    "k": {
+        **{f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
+        "K=3, deployed on returns": {"n_online_policies": 3, "deployment_choice": "returns"},
+    },
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
     # Without the kept-policy guard and the warm start, which read the online selection's rollouts the others lack.

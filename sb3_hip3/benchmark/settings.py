@@ -66,6 +66,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "warm_start_bandit": False,
     "deployment_test_every": 0,
     "deployment_window": 10,
+    "deployment_choice": "bandit",
     "bc_steps": 0,
     "snapshot_averaging": 0.0,
     "pool_trainer": "process",

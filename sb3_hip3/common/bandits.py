@@ -425,6 +425,10 @@ class ExpWeight(BaseBandit):
         self.log_weights -= self.log_weights.max()
 
 
+#: How a :class:`PolicyExpansionBandit` chooses the deployed policy (its ``deploy``).
+DEPLOY_CHOICES = ("bandit", "returns")
+
+
 class PolicyExpansionBandit(BaseBandit):
     """
     The bandit over K pool policies that are each kept as they were and fine-tuned as a copy (policy expansion, PEX):
@@ -438,7 +442,15 @@ class PolicyExpansionBandit(BaseBandit):
       kept until the mean of its copy's last ``window`` episode returns (:meth:`record_return`) is higher than the
       kept policy's. Episode returns, not the held choices' rewards: on a terminating task a policy that speeds up
       and falls earns more per choice than one that stays up (measured: deployed on its per-choice returns, a copy
-      scored 6.5 where its kept policy scored 16.7). Windowed, because the copy changes while it trains.
+      scored 6.5 where its kept policy scored 16.7). Windowed, because the copy changes while it trains. Which
+      policy is deployed is ``deploy``'s: ``"bandit"``, the policy bandit's choice per state; ``"returns"``, in every
+      state the one policy whose deployed side has the highest recent mean episode return (:meth:`best_policy`).
+      Why the second: only the copies act online, so the policy bandit learns to choose between kept policies from
+      what their copies earned (measured at ``midi``, Hopper random, novel task, seed 0: it settled on a kept policy
+      that scores 11.8 alone, when the kept policy of the best selection rollout scores 21.4;
+      ``benchmarks/results/midi/FINDINGS.md``), while the episode returns rate each side on its own evidence.
+    - :meth:`policy_probabilities`, the policy bandit's own probabilities over the K policies: who fine-tuning acts
+      with (HiP3's model rollouts too), whatever ``deploy`` is.
 
     One bandit over the 2K arms was measured to fail (``benchmarks/results/switch/pool-arms/``): LinUCB fits a linear
     model per arm on the few contexts each has seen and extrapolates, so two identical arms scored -1.7 and -12.2 at
@@ -446,13 +458,18 @@ class PolicyExpansionBandit(BaseBandit):
 
     :param policy_bandit: the bandit over the K policies (its ``n_arms`` is K).
     :param window: episode returns per side remembered, >= 1.
+    :param deploy: which policy deployment acts with: ``"bandit"`` (the policy bandit's choice per state) or
+        ``"returns"`` (:meth:`best_policy` in every state).
     """
 
-    def __init__(self, policy_bandit: BaseBandit, window: int = 10) -> None:
+    def __init__(self, policy_bandit: BaseBandit, window: int = 10, deploy: str = "bandit") -> None:
         # No seed: the policy bandit breaks its own ties, and the side is chosen without any.
         super().__init__(2 * policy_bandit.n_arms, policy_bandit.context_dim)
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
             raise ValueError(f"window must be a positive integer, got {window!r}")
+        if deploy not in DEPLOY_CHOICES:
+            raise ValueError(f"deploy must be one of {', '.join(map(repr, DEPLOY_CHOICES))}: got {deploy!r}")
+        self.deploy = deploy
         self.policy_bandit = policy_bandit
         self.n_policies = policy_bandit.n_arms
         self.window = int(window)
@@ -500,8 +517,28 @@ class PolicyExpansionBandit(BaseBandit):
         means = self.recent_means()
         return (np.isfinite(means).all(axis=1) & (means[:, 1] > means[:, 0])).astype(np.int64)
 
+    def best_policy(self) -> int | None:
+        """
+        The policy whose deployed side (:meth:`deployed_sides`) has the highest recent mean episode return; ties go to
+        the lower index (HiP3's arm order is the top-K selection's). None while no side has a return.
+        """
+        means = self.recent_means()
+        deployed = means[np.arange(self.n_policies), self.deployed_sides()]
+        if not np.isfinite(deployed).any():
+            return None
+        return int(np.nanargmax(deployed))
+
+    def policy_probabilities(self, context: np.ndarray) -> np.ndarray:
+        """The policy bandit's probabilities over the K policies: (context_dim,) or (n, context_dim) to (K,) or (n, K)."""
+        return self.policy_bandit.probabilities(context)
+
     def _probabilities(self, contexts: np.ndarray) -> np.ndarray:
-        policies = self.policy_bandit._probabilities(contexts)
+        best = self.best_policy() if self.deploy == "returns" else None
+        if best is None:
+            policies = self.policy_bandit._probabilities(contexts)
+        else:
+            policies = np.zeros((len(contexts), self.n_policies))
+            policies[:, best] = 1.0
         copy_deployed = self.deployed_sides().astype(np.float64)
         return np.concatenate([policies * (1.0 - copy_deployed), policies * copy_deployed], axis=1)
 

@@ -26,7 +26,7 @@ from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tqdm.auto import tqdm
 
-from sb3_hip3.common.bandits import BaseBandit, PolicyExpansionBandit, make_bandit
+from sb3_hip3.common.bandits import DEPLOY_CHOICES, BaseBandit, PolicyExpansionBandit, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS, EvaluationCallback, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, write_text_atomically
@@ -88,6 +88,7 @@ ONLINE_ARGUMENTS = frozenset(
         "warm_start_bandit",
         "deployment_test_every",
         "deployment_window",
+        "deployment_choice",
         "eval_freq",
         "n_eval_episodes",
     )
@@ -241,6 +242,12 @@ class HiP3:
         episode, as it explored. Not in the paper.
     :param deployment_window: each side's last this many episode returns are what deployment compares
         (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`'s window).
+    :param deployment_choice: with ``keep_pool_policies``, which policy :meth:`predict` acts with: ``"bandit"``, the
+        bandit's choice per state (Alg. 1); ``"returns"``, in every state the one policy whose deployed side (kept or
+        copy) has the highest recent mean episode return, the kept side's being its top-K selection rollouts
+        (:meth:`~sb3_hip3.common.bandits.PolicyExpansionBandit.best_policy`). Fine-tuning follows the bandit either
+        way. Not in the paper: only the copies act online, so the bandit learns its choice between kept policies from
+        what their copies earn.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
         acts for those steps and is rewarded with their discounted return
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
@@ -325,6 +332,7 @@ class HiP3:
         warm_start_bandit: bool = False,
         deployment_test_every: int = 0,
         deployment_window: int = 10,
+        deployment_choice: str = "bandit",
         bc_steps: int = 0,
         snapshot_averaging: float = 0.0,
         pool_trainer: str = "process",
@@ -365,6 +373,10 @@ class HiP3:
             raise ValueError("keep_pool_policies judges a kept policy by its top-K rollouts: needs warm_start_bandit")
         if deployment_test_every and not keep_pool_policies:
             raise ValueError("deployment_test_every tests a copy against its kept pool policy: needs keep_pool_policies")
+        if deployment_choice not in DEPLOY_CHOICES:
+            raise ValueError(f"deployment_choice must be one of {DEPLOY_CHOICES}, got {deployment_choice!r}")
+        if deployment_choice != "bandit" and not keep_pool_policies:
+            raise ValueError(f"deployment_choice={deployment_choice!r} ranks kept pool policies: needs keep_pool_policies")
         check_executor(executor)
         _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, executor)
         if online_objective not in ONLINE_OBJECTIVES:
@@ -405,6 +417,7 @@ class HiP3:
         self.keep_pool_policies, self.bandit_horizon = keep_pool_policies, bandit_horizon
         self.warm_start_bandit = warm_start_bandit
         self.deployment_test_every, self.deployment_window = deployment_test_every, deployment_window
+        self.deployment_choice = deployment_choice
         self.bc_steps = bc_steps
         self.snapshot_averaging = snapshot_averaging
         self.pool_trainer = pool_trainer
@@ -873,7 +886,7 @@ class HiP3:
         if not self.keep_pool_policies:
             return make_bandit(self.bandit_name, n_arms, obs_dim, **kwargs)
         policy_bandit = make_bandit(self.bandit_name, n_arms // 2, obs_dim, **kwargs)
-        return PolicyExpansionBandit(policy_bandit, window=self.deployment_window)
+        return PolicyExpansionBandit(policy_bandit, window=self.deployment_window, deploy=self.deployment_choice)
 
     def _copy_model(self, model: SAC) -> SAC:
         """An independent copy of a pool model (through its SB3 zip)."""
@@ -964,7 +977,10 @@ class HiP3:
     def _bandit_arms(self, observations: np.ndarray, deterministic: bool) -> np.ndarray:
         """The arm the bandit rates highest in each state (argmax of its probabilities), shape (n,)."""
         assert self.bandit is not None
-        probabilities = np.atleast_2d(self.bandit.probabilities(observations))
+        return self._highest(np.atleast_2d(self.bandit.probabilities(observations)), deterministic)
+
+    def _highest(self, probabilities: np.ndarray, deterministic: bool) -> np.ndarray:
+        """Each row's most probable arm of (n, arms) probabilities, shape (n,)."""
         if deterministic:
             # Ties (all arms, before any bandit update) go to the best-ranked top-K policy, arm 0.
             return probabilities.argmax(axis=1)
@@ -985,9 +1001,12 @@ class HiP3:
     def _rollout_actions(self, observations: np.ndarray) -> np.ndarray:
         """The model rollouts' actions: the bandit's policy per state, sampled, acting as fine-tuning does (a copy)."""
         observations = np.asarray(observations, dtype=np.float32).reshape(-1, *self.observation_space.shape)
-        arms = self._bandit_arms(observations, deterministic=False)
-        if self.keep_pool_policies:
-            arms = arms % self.n_online_policies + self.n_online_policies
+        if isinstance(self.bandit, PolicyExpansionBandit):
+            # The policy bandit's choice, as fine-tuning's (deployment may choose otherwise: deployment_choice).
+            policies = self._highest(np.atleast_2d(self.bandit.policy_probabilities(observations)), deterministic=False)
+            arms = policies + self.n_online_policies
+        else:
+            arms = self._bandit_arms(observations, deterministic=False)
         return self._arm_actions(observations, arms, deterministic=False)
 
     def predict(
