@@ -1141,7 +1141,9 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
     assert len(selected) > 0 and min(selected) >= n_trained and bandit.counts[:, 1].sum() > 0
     acting = []
     monkeypatch.setattr(offline_hip3, "_arm_actions", lambda observations, arms, deterministic: acting.append(arms))
+    # Deployment would act with kept policy 0 everywhere, the policy bandit chooses policy 0: its copy acts.
     monkeypatch.setattr(offline_hip3, "_bandit_arms", lambda observations, deterministic: np.zeros(len(observations), int))
+    monkeypatch.setattr(bandit, "policy_probabilities", lambda contexts: np.eye(n_trained)[np.zeros(len(contexts), int)])
     offline_hip3._rollout_actions(np.zeros((4, *offline_hip3.observation_space.shape)))
     np.testing.assert_array_equal(acting[0], n_trained)
     with pytest.raises(ValueError, match="warm_start_bandit"):
