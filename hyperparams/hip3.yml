@@ -103,6 +103,10 @@ paper: &paper
   topk_method: 'online'
   topk_rollouts: 1
   topk_horizon: 100
+  # Not in the paper: a second selection stage, the topk_finalists best playing topk_finalist_episodes whole episodes
+  # each, the top K ranked by those (0: one stage, Alg. 1 line 15).
+  topk_finalists: 0
+  topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=2000)"    # topk_method fqe only (Table 10): FQE steps per pool policy, not in Table 6
   bandit: 'linucb'
   # Not in Table 6: omega (confidence weight, Eq. 8) and the learning rate gamma < 1 of Eq. 9.

@@ -55,6 +55,8 @@ paper: &paper
   topk_method: 'online'
   topk_rollouts: 1
   topk_horizon: 100
+  topk_finalists: 0               # hip3.yml's
+  topk_finalist_episodes: 2       # hip3.yml's
   fqe_kwargs: "dict(n_steps=2000)"    # topk_method fqe only (Table 10): FQE steps per pool policy, not in Table 6
   bandit: 'linucb'
   bandit_kwargs: "dict(omega=1.0, learning_rate=0.1)"

@@ -434,7 +434,7 @@ def test_fqe_top_k_spends_no_real_steps(offline_hip3, hopper_dataset):
 def test_online_top_k_is_ordered_best_first_by_its_rollouts(offline_hip3, monkeypatch):
     # The bandit breaks its first ties toward the first arm: the top-K must come best first.
     scores = iter([1.0, 3.0, 2.0, 0.0])
-    monkeypatch.setattr(offline_hip3, "_short_rollouts", lambda model, venv: (next(scores), []))
+    monkeypatch.setattr(offline_hip3, "_short_rollouts", lambda model, venv, n_episodes, horizon: (next(scores), []))
     monkeypatch.setattr(offline_hip3, "n_online_policies", 3)
     chosen, _, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
     observations = as_offline_dataset(hopper_random_transitions(20, seed=1)).observations
@@ -443,6 +443,65 @@ def test_online_top_k_is_ordered_best_first_by_its_rollouts(offline_hip3, monkey
         np.testing.assert_array_equal(
             model.predict(observations, deterministic=True)[0], reference.predict(observations, deterministic=True)[0]
         )
+
+
+def test_top_k_finalists_are_ranked_on_their_whole_episodes(offline_hip3, monkeypatch):
+    # Stage 1 ranks the pool 1, 2, 0, 3; the 3 finalists' whole episodes rank them 0, 2, 1: the top 2 are 0 and 2.
+    first, second, calls = iter([1.0, 3.0, 2.0, 0.0]), {1: 5.0, 2: 7.0, 0: 9.0}, []
+    pool_index = {entry.model_bytes: i for i, entry in enumerate(offline_hip3.pool)}
+    load = offline_hip3.pool_algorithm.load
+
+    def rollouts(model, venv, n_episodes, horizon):
+        calls.append((model.index, n_episodes, horizon))
+        return (next(first) if len(calls) <= 4 else second[model.index]), []
+
+    def load_and_name(buffer, device):
+        model = load(buffer, device=device)
+        model.index = pool_index[buffer.getvalue()]
+        return model
+
+    monkeypatch.setattr(offline_hip3, "_short_rollouts", rollouts)
+    monkeypatch.setattr(offline_hip3.pool_algorithm, "load", load_and_name)
+    monkeypatch.setattr(offline_hip3, "topk_finalists", 3)
+    monkeypatch.setattr(offline_hip3, "topk_finalist_episodes", 4)
+    chosen, _, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
+    assert [model.index for model in chosen] == [0, 2]
+    # Stage 2 plays only the finalists, each 4 whole episodes (to Hopper's time limit of 1000 steps).
+    assert calls[:4] == [(i, TINY_HIP3["topk_rollouts"], TINY_HIP3["topk_horizon"]) for i in range(4)]
+    assert calls[4:] == [(i, 4, 1000) for i in (1, 2, 0)]
+    for bad in ({"topk_finalists": 1}, {"topk_finalists": 3, "topk_method": "pareto"}, {"topk_finalist_episodes": 0}):
+        with pytest.raises(ValueError, match="topk_finalist"):
+            HiP3("Hopper-v4", **{**TINY_HIP3, **bad})
+
+
+def test_top_k_finalists_play_whole_episodes_in_the_budget_and_the_kept_side_records_their_starts(
+    offline_hip3, monkeypatch, tmp_path
+):
+    settings = {"keep_pool_policies": True, "warm_start_bandit": True, "topk_finalists": 3, "topk_finalist_episodes": 2}
+    for key, value in settings.items():
+        monkeypatch.setattr(offline_hip3, key, value)
+    kept, select = [], offline_hip3._select_online_policies
+
+    def select_and_keep(venv):
+        chosen = select(venv)
+        kept.append(chosen)
+        return chosen
+
+    monkeypatch.setattr(offline_hip3, "_select_online_policies", select_and_keep)
+    CountingWrapper.steps = 0
+    offline_hip3.finetune(CountingWrapper(gym.make("Hopper-v4")), total_timesteps=400, log_dir=str(tmp_path))
+    _, steps, transitions, rollouts = kept[0]
+    # Every real step the selection took is in the budget and in D_E's first transitions.
+    assert offline_hip3.topk_steps == steps == len(transitions) and CountingWrapper.steps == 400
+    horizon = TINY_HIP3["topk_horizon"]
+    for k, episodes in enumerate(rollouts):
+        first, whole = episodes[: TINY_HIP3["topk_rollouts"]], episodes[TINY_HIP3["topk_rollouts"] :]
+        assert len(whole) == 2 and all(len(episode) <= horizon for episode in first)
+        # A finalist's episodes run to their end (termination or the time limit), past the first stage's cut.
+        assert all(bool(episode[-1][4][0]) for episode in whole)
+        # The kept side holds each selection episode's first topk_horizon steps, as the copies' episodes are cut.
+        returns = [sum(float(t[3][0]) for t in episode[:horizon]) for episode in episodes]
+        np.testing.assert_allclose(offline_hip3.bandit.recent[k, 0, : len(returns)], returns)
 
 
 class TrainingStartProbe(BaseCallback):
@@ -1010,6 +1069,8 @@ def test_deployed_on_returns_hip3_acts_with_one_policy_everywhere_while_fine_tun
     for key, value in (("keep_pool_policies", True), ("warm_start_bandit", True), ("deployment_choice", "returns")):
         monkeypatch.setattr(offline_hip3, key, value)
         monkeypatch.setitem(offline_hip3.config, key, value)
+    # Counts left by an earlier fine-tuning with other arms: this run's evaluations count its own arms from 0.
+    offline_hip3.predicted_arm_steps = np.full(3, 1000)
     offline_hip3.finetune("Hopper-v4", total_timesteps=300, log_dir=str(tmp_path))
     bandit = offline_hip3.bandit
     assert isinstance(bandit, PolicyExpansionBandit) and bandit.deploy == "returns"
@@ -1120,22 +1181,21 @@ def test_a_warm_started_bandit_first_learns_each_chosen_policys_selection_rollou
     offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=Start(), log_dir=str(tmp_path))
     before = [(arm, reward) for learning, arm, reward in updates if not learning]
     expected = []
-    for k, rollout in enumerate(rollouts):
-        observations = [obs[0] for obs, *_ in rollout]
-        rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
-        for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
-            expected.append((k, value))
+    for k, episodes in enumerate(rollouts):
+        for episode in episodes:
+            observations = [obs[0] for obs, *_ in episode]
+            rewards, dones = [float(t[3][0]) for t in episode], [bool(t[4][0]) for t in episode]
+            for _, value in held_choice_returns(observations, rewards, dones, horizon, offline_hip3.gamma):
+                expected.append((k, value))
     # Each policy learns its own choices once, before the first online step.
     assert len(before) == len(expected) > 0
     assert sorted(before) == pytest.approx(sorted(expected))
     # The kept side of each policy holds its selection episodes' returns, cut at topk_horizon as the copies' are.
     n_trained, bandit = TINY_HIP3["n_online_policies"], offline_hip3.bandit
-    for k, rollout in enumerate(rollouts):
-        observations = [obs[0] for obs, *_ in rollout]
-        rewards, dones = [float(t[3][0]) for t in rollout], [bool(t[4][0]) for t in rollout]
-        episodes = [value for _, value in held_choice_returns(observations, rewards, dones, offline_hip3.topk_horizon, 1.0)]
-        assert bandit.counts[k, 0] == len(episodes) > 0
-        np.testing.assert_allclose(bandit.recent[k, 0, : len(episodes)], episodes)
+    for k, episodes in enumerate(rollouts):
+        returns = [sum(float(t[3][0]) for t in episode[: offline_hip3.topk_horizon]) for episode in episodes]
+        assert bandit.counts[k, 0] == len(returns) > 0
+        np.testing.assert_allclose(bandit.recent[k, 0, : len(returns)], returns)
     # The kept policies never act while fine-tuning: their copies do, in the real steps and in the model rollouts
     # (whatever the deployment would choose), and their episodes are recorded.
     assert len(selected) > 0 and min(selected) >= n_trained and bandit.counts[:, 1].sum() > 0

@@ -67,6 +67,8 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "deployment_test_every": 0,
     "deployment_window": 10,
     "deployment_choice": "bandit",
+    "topk_finalists": 0,
+    "topk_finalist_episodes": 2,
     "bc_steps": 0,
     "snapshot_averaging": 0.0,
     "pool_trainer": "process",

@@ -446,9 +446,8 @@ class PolicyExpansionBandit(BaseBandit):
       policy is deployed is ``deploy``'s: ``"bandit"``, the policy bandit's choice per state; ``"returns"``, in every
       state the one policy whose deployed side has the highest recent mean episode return (:meth:`best_policy`).
       Why the second: only the copies act online, so the policy bandit learns to choose between kept policies from
-      what their copies earned (measured at ``midi``, Hopper random, novel task, seed 0: from a per-state mix that
-      scored 21.4 at the switch it settled on a kept policy that scores 11.8 alone;
-      ``benchmarks/results/midi/FINDINGS.md``), while the episode returns rate each side on its own evidence.
+      what their copies earned (``benchmarks/results/midi/FINDINGS.md``), while the episode returns rate each side
+      on its own evidence.
     - :meth:`policy_probabilities`, the policy bandit's own probabilities over the K policies: who fine-tuning acts
       with (HiP3's model rollouts too), whatever ``deploy`` is.
 

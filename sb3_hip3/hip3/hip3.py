@@ -67,6 +67,8 @@ ONLINE_ARGUMENTS = frozenset(
         "topk_method",
         "topk_rollouts",
         "topk_horizon",
+        "topk_finalists",
+        "topk_finalist_episodes",
         "fqe_kwargs",
         "bandit",
         "bandit_kwargs",
@@ -95,6 +97,8 @@ ONLINE_ARGUMENTS = frozenset(
 )
 #: One real step as SB3's ``ReplayBuffer.add`` takes it: obs, next_obs, action, reward, done, infos.
 Transition = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]
+#: The real episodes one policy played in the top-K selection, in order, each its transitions.
+Episodes = list[list[Transition]]
 FORMAT = "sb3_hip3.HiP3/2"
 
 
@@ -133,6 +137,17 @@ def _check_online_departures(
     for name, value, least in counts:
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
             raise ValueError(f"{name} counts real episodes, an integer >= {least}: got {value!r}")
+
+
+def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: int, n_online_policies: int) -> None:
+    """A clear error for a second selection stage (HiP3's ``topk_finalists``) out of range or without real rollouts."""
+    for name, value, least in (("topk_finalists", finalists, 0), ("topk_finalist_episodes", finalist_episodes, 1)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+            raise ValueError(f"{name} counts {name.split('_')[-1]}, an integer >= {least}: got {value!r}")
+    if finalists and topk_method != "online":
+        raise ValueError("topk_finalists is a second stage of the real rollouts' selection: needs topk_method='online'")
+    if 0 < finalists < n_online_policies:
+        raise ValueError(f"topk_finalists ({finalists}) must be 0 or at least n_online_policies ({n_online_policies})")
 
 
 def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str) -> None:
@@ -253,6 +268,13 @@ class HiP3:
         (:class:`~sb3_hip3.hip3.finetune.HeldChoice`; :meth:`predict` holds it too); 1 (Alg. 1 lines 23 and 25): a
         choice per step, rewarded with the step's own reward, which on a terminating task rates a policy that speeds
         up before it falls above one that stays up. Not in the paper.
+    :param topk_finalists: F: with ``topk_method="online"``, a second stage of the selection: the F best by their
+        rollouts cut at ``topk_horizon`` each play ``topk_finalist_episodes`` more real episodes, whole (to their end
+        or the env's time limit, counted in the budget and stored in D_E as the first stage's), and the top K are the
+        finalists with the best mean return over those; 0 (default, Alg. 1 line 15): one stage. F >= K. Not in the
+        paper: one rollout cut at ``topk_horizon`` ranks a policy that earns fast and falls above one that stands,
+        and one episode is noisy (``benchmarks/results/midi/FINDINGS.md``, ``benchmarks/results/topk*``).
+    :param topk_finalist_episodes: R >= 1, the whole episodes each finalist plays.
     :param warm_start_bandit: the bandit's first observations are the top-K selection's real rollouts (``topk_method
         ="online"``), each cut into the choices the bandit would hold and credited to its policy's arm (the kept one
         with ``keep_pool_policies``, whose deterministic actions they are): the bandit starts knowing what each policy
@@ -304,6 +326,8 @@ class HiP3:
         topk_method: str = "online",
         topk_rollouts: int = 1,
         topk_horizon: int = 100,
+        topk_finalists: int = 0,
+        topk_finalist_episodes: int = 2,
         fqe_kwargs: dict[str, Any] | None = None,
         bandit: str = "linucb",
         bandit_kwargs: dict[str, Any] | None = None,
@@ -367,6 +391,7 @@ class HiP3:
             deployment_test_every,
             deployment_window,
         )
+        _check_topk_finalists(topk_method, topk_finalists, topk_finalist_episodes, n_online_policies)
         if warm_start_bandit and topk_method != "online":
             raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
         if keep_pool_policies and not warm_start_bandit:
@@ -398,6 +423,7 @@ class HiP3:
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
         self.model_fit_kwargs = dict(model_fit_kwargs or {})
         self.topk_method, self.topk_rollouts, self.topk_horizon = topk_method, topk_rollouts, topk_horizon
+        self.topk_finalists, self.topk_finalist_episodes = topk_finalists, topk_finalist_episodes
         self.fqe_kwargs = dict(fqe_kwargs or {})
         self.bandit_name, self.bandit_kwargs = bandit, dict(bandit_kwargs or {})
         make_bandit(bandit, 1, 0, **self.bandit_kwargs)  # a wrong name or argument fails here, not after the offline stage
@@ -761,6 +787,8 @@ class HiP3:
         if self.keep_pool_policies:
             # Arm k: top-K policy k as the pool left it, arm K + k its fine-tuned copy (not in Alg. 1).
             self.arm_models = [self._copy_model(model) for model in self.arm_models] + self.arm_models
+        # The evaluations count the states each of this run's arms acts in.
+        self.predicted_arm_steps = np.zeros(len(self.arm_models), dtype=np.int64)
         if self.topk_steps >= total_timesteps:
             raise ValueError(f"The top-K selection used {self.topk_steps} of {total_timesteps} steps: raise the budget")
         self.bandit = self._make_bandit(len(self.arm_models), self.seed)  # line 16
@@ -822,16 +850,16 @@ class HiP3:
             )
         return env
 
-    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int, list[Transition], list[list[Transition]]]:
+    def _select_online_policies(self, venv: DummyVecEnv) -> tuple[list[SAC], int, list[Transition], list[Episodes]]:
         """
         Line 15: top ``n_online_policies`` of the pool.
 
         :return: the models, the real steps the selection used, the real transitions it saw, and each chosen model's
-            own (empty where the selection took no real step).
+            own episodes (none where the selection took no real step).
         """
         assert self.pool is not None
         k, steps, transitions = self.n_online_policies, 0, []
-        rollouts: list[list[Transition]] = []
+        rollouts: list[Episodes] = []
         if self.topk_method == "pareto":
             chosen = self.pool.top_k(k).entries
         elif self.topk_method == "model":
@@ -849,35 +877,49 @@ class HiP3:
             for entry in self.pool:
                 # Not entry.load_model: caching all pool models would keep every one of them in memory.
                 model = self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device)
-                score, seen = self._short_rollouts(model, venv)
+                score, seen = self._short_rollouts(model, venv, self.topk_rollouts, self.topk_horizon)
                 scores.append(score)
                 seen_by.append(seen)
-                steps += len(seen)
-                transitions += seen
-            order = np.argsort(-np.asarray(scores), kind="stable")[:k]
-            chosen = [self.pool[int(i)] for i in order]
-            rollouts = [seen_by[int(i)] for i in order]
+            order = np.argsort(-np.asarray(scores), kind="stable")
+            if self.topk_finalists:
+                finalists = order[: self.topk_finalists]
+                limit = venv.envs[0].spec.max_episode_steps if venv.envs[0].spec is not None else None
+                if limit is None:
+                    raise ValueError("topk_finalists plays whole episodes: the online env needs a time limit")
+                finals = []
+                for i in finalists.tolist():
+                    model = self.pool_algorithm.load(io.BytesIO(self.pool[i].model_bytes), device=self.device)
+                    score, seen = self._short_rollouts(model, venv, self.topk_finalist_episodes, int(limit))
+                    finals.append(score)
+                    seen_by[i] = seen_by[i] + seen
+                order = np.concatenate([finalists[np.argsort(-np.asarray(finals), kind="stable")], order[len(finalists) :]])
+            for episodes in seen_by:
+                for episode in episodes:
+                    steps += len(episode)
+                    transitions += episode
+            chosen = [self.pool[int(i)] for i in order[:k]]
+            rollouts = [seen_by[int(i)] for i in order[:k]]
         # Fresh copies: fine-tuning must not change the pool's own snapshots.
         models = [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen]
         return models, steps, transitions, rollouts or [[] for _ in models]
 
-    def _warm_start_bandit(self, rollouts: list[list[Transition]]) -> None:
+    def _warm_start_bandit(self, rollouts: list[Episodes]) -> None:
         """
-        The bandit's first observations: each top-K policy's selection rollout, cut into the choices the bandit would
-        hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to arm k, the policy
-        (kept as it acted there, with ``keep_pool_policies``, whose episode returns they also are).
+        The bandit's first observations: each top-K policy's selection episodes, each cut into the choices the bandit
+        would hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to arm k, the
+        policy (kept as it acted there, with ``keep_pool_policies``, whose episode returns they also are).
         """
         assert self.bandit is not None
-        for k, rollout in enumerate(rollouts):
-            observations = [obs[0] for obs, *_ in rollout]
-            rewards = [float(reward[0]) for _, _, _, reward, _, _ in rollout]
-            dones = [bool(done[0]) for _, _, _, _, done, _ in rollout]
-            for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
-                self.bandit.update(k, context, value)
-            if isinstance(self.bandit, PolicyExpansionBandit):
-                # The selection's episodes, cut at topk_horizon as the copies' are (HierarchicalSAC episode_horizon).
-                for _, value in held_choice_returns(observations, rewards, dones, self.topk_horizon, 1.0):
-                    self.bandit.record_return(k, value)
+        for k, episodes in enumerate(rollouts):
+            for episode in episodes:
+                observations = [obs[0] for obs, *_ in episode]
+                rewards = [float(reward[0]) for _, _, _, reward, _, _ in episode]
+                dones = [bool(done[0]) for _, _, _, _, done, _ in episode]
+                for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
+                    self.bandit.update(k, context, value)
+                if isinstance(self.bandit, PolicyExpansionBandit):
+                    # The episode's first topk_horizon steps, as the copies' are measured (HierarchicalSAC episode_horizon).
+                    self.bandit.record_return(k, float(sum(rewards[: self.topk_horizon])))
 
     def _make_bandit(self, n_arms: int, seed: int | None) -> BaseBandit:
         """The online bandit over ``n_arms`` arms: ``bandit``, or over kept pool policies a PolicyExpansionBandit of it."""
@@ -895,17 +937,20 @@ class HiP3:
         buffer.seek(0)
         return self.pool_algorithm.load(buffer, device=self.device)
 
-    def _short_rollouts(self, model: BaseAlgorithm, venv: DummyVecEnv) -> tuple[float, list[Transition]]:
+    def _short_rollouts(
+        self, model: BaseAlgorithm, venv: DummyVecEnv, n_episodes: int, horizon: int
+    ) -> tuple[float, Episodes]:
         """
-        Mean return of ``topk_rollouts`` real episodes truncated at ``topk_horizon`` steps, and their transitions.
+        Mean return of ``n_episodes`` real deterministic episodes truncated at ``horizon`` steps, and each episode's
+        transitions.
 
         A transition is SB3's ``ReplayBuffer.add`` arguments with the env's (unscaled) action; a done step's next
         observation is the terminal one, and an episode cut at the horizon is not marked done.
         """
-        returns, transitions = [], []
-        for _ in range(self.topk_rollouts):
-            obs, total = np.asarray(venv.reset()), 0.0
-            for _ in range(self.topk_horizon):
+        returns, episodes = [], []
+        for _ in range(n_episodes):
+            obs, total, transitions = np.asarray(venv.reset()), 0.0, []
+            for _ in range(horizon):
                 action, _ = model.predict(obs, deterministic=True)
                 next_obs, reward, done, infos = venv.step(action)
                 real_next_obs = np.asarray(next_obs).copy()
@@ -917,7 +962,8 @@ class HiP3:
                 if done[0]:
                     break
             returns.append(total)
-        return float(np.mean(returns)), transitions
+            episodes.append(transitions)
+        return float(np.mean(returns)), episodes
 
     def _utility_fn(self, ensemble: ProbabilisticEnsemble) -> UtilityFn:
         """u_hat = exp(-u / kappa) of ``ensemble`` (retrained online in place) on policy-scaled actions, differentiable."""
