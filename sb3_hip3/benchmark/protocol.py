@@ -42,6 +42,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         **{f"K={k}": {"n_online_policies": k} for k in (1, 3, 5, 10)},
         "K=3, deployed on returns": {"n_online_policies": 3, "deployment_choice": "returns"},
     },
+    # Alg. 1 line 15 in one stage (rollouts cut at topk_horizon) or with a second: the 3 best play 2 whole episodes each.
+    "finalists": {"finalists=0": {}, "finalists=3, 2 episodes": {"topk_finalists": 3, "topk_finalist_episodes": 2}},
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
     # Without the kept-policy guard and the warm start, which read the online selection's rollouts the others lack.
