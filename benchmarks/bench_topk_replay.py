@@ -3,7 +3,9 @@ The top-K selection a benchmark run made (Alg. 1 line 15, ``topk_method="online"
 rebuilt from its artifacts (its pool, ensemble and settings), and its selection runs again on the task's env seeded
 as the run seeded it, so it plays the same rollouts. Per chosen policy, in the arm order it was given (arm k is
 kept policy k with ``keep_pool_policies``): its name, its selection episodes' lengths and returns. The real steps the
-selection spent are the run's ``online_steps`` at its first evaluation, which checks the replay.
+selection spent are the run's ``online_steps`` at its first evaluation, which checks the replay. With ``--finalists
+F`` the same selection gets HiP3's second stage (``topk_finalists=F``, ``topk_finalist_episodes=R``): what the run
+would have chosen with it.
 
 Reads a benchmark run's artifacts (no training).
 
@@ -33,11 +35,14 @@ def main() -> None:
     add_cell_arguments(parser)
     parser.add_argument("--task", choices=("same", "novel"), default="novel")
     parser.add_argument("--data-dir", default="/work/shared/datasets", help="the run's datasets (the offline stage reads it)")
+    parser.add_argument("--finalists", type=int, default=0, help="F: HiP3's topk_finalists (0: the run's selection)")
+    parser.add_argument("--finalist-episodes", type=int, default=2, help="R: HiP3's topk_finalist_episodes")
     args = parser.parse_args()
     th.set_num_threads(1)
     named = parse_cell(args)
     cell = Cell(named.env_id, named.kind, Layout(named.layout.root, args.data_dir, args.preset))
-    title = f"The top-K selection replayed ({args.preset}, {args.cell}, {args.task} task)"
+    stage = f", {args.finalists} finalists x {args.finalist_episodes} episodes" if args.finalists else ""
+    title = f"The top-K selection replayed ({args.preset}, {args.cell}, {args.task} task{stage})"
     lines = [*markdown_head(title, __doc__), "", "| seed | arm | policy | episode steps | episode returns |"]
     lines.append("|---|---|---|---|---|")
     totals = []
@@ -45,6 +50,7 @@ def main() -> None:
         job = Job("online", "hip3", cell.env_id, cell.kind, seed, task=args.task)
         hip3 = build_hip3(job, cell.layout, args.preset, "cpu")
         hip3.verbose = 0
+        hip3.topk_finalists, hip3.topk_finalist_episodes = args.finalists, args.finalist_episodes
         # With the pool in place the offline stage only reloads it.
         hip3.learn_offline(load_dataset(cell.layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id))
         task_env = cell.env_id if args.task == "same" else novel_env_id(cell.env_id)
