@@ -352,6 +352,12 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     standing = "\n".join(hip3_standing(summary_table(runs)))
     # sac has one seed: no spread to weigh the margin against, so the verdict is not called clear.
     assert "hip3 loses" in standing and "not a clear result" in standing and "± n/a (n=1)" in standing
+    # Equal means (a variant that chose the same policy in every seed) are a tie, not a loss.
+    tied = pd.DataFrame(
+        [{"env": "Hopper-v4", "dataset": "random", "task": "novel", "method": m, "mean": 24.1, "std": 6.8, "count": 3}
+         for m in ("hip3", "hip3[other]")]
+    )  # fmt: skip
+    assert "hip3 ties (24.1 ± 6.8 (n=3) vs hip3[other]" in "\n".join(hip3_standing(tied))
 
 
 def test_an_ablations_pools_are_reported_per_variant(tmp_path):

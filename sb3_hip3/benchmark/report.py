@@ -184,7 +184,7 @@ def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
         resolved = min(mine["count"], best_other["count"]) >= 2 and abs(margin) > spread
         wins += margin > 0
         clear += resolved and margin > 0
-        verdict = "wins" if margin > 0 else "loses"
+        verdict = "wins" if margin > 0 else "ties" if margin == 0 else "loses"
         if resolved:
             caveat = ""
         elif min(mine["count"], best_other["count"]) < 2:
