@@ -180,9 +180,9 @@ mini:
   constraint_threshold: 0.985     # cos(10 deg), see the paper block
   n_model_eval_rollouts: 20
   n_timesteps: 10000
-  # K_on by measurement (benchmarks/results/mini-ablation-k, Hopper random, 3 seeds): K = 1 17.1 +- 11.5 vs K = 3
-  # 7.1 +- 0.9 on the novel task (higher in 3 of 3 seeds), 14.2 +- 15.0 vs 5.9 +- 1.1 on the same task (2 of 3): at
-  # 10,000 real steps the arms of K = 3 share the updates one arm needs. Table 6 (paper): 5.
+  # K_on by measurement (benchmarks/results/mini-ablation-k, Hopper random, 3 seeds; session 22, these settings):
+  # K = 1 same 22.9 +- 7.0, novel 24.1 +- 6.8 vs K = 3 7.7 +- 3.7 and 17.8 +- 7.7 (the bandit deploys a per-state
+  # mix of the kept policies that wanders); K = 3 deployed on returns scores K = 1's in every seed. Table 6: 5.
   n_online_policies: 1
   topk_horizon: 500               # cut at 100 steps the rollouts rank a policy that moves and then falls above one that stays up:
                                   # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
