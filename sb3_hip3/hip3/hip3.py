@@ -873,6 +873,10 @@ class HiP3:
             order = np.argsort([-entry.info["fqe"] for entry in self.pool], kind="stable")[:k]
             chosen = [self.pool[int(i)] for i in order]
         else:
+            limit = venv.envs[0].spec.max_episode_steps if venv.envs[0].spec is not None else None
+            if self.topk_finalists and limit is None:
+                # Before the first stage, so that no real step is spent on a selection that cannot finish.
+                raise ValueError("topk_finalists plays whole episodes: the online env needs a time limit")
             scores, seen_by = [], []
             for entry in self.pool:
                 # Not entry.load_model: caching all pool models would keep every one of them in memory.
@@ -882,11 +886,8 @@ class HiP3:
                 seen_by.append(seen)
             order = np.argsort(-np.asarray(scores), kind="stable")
             if self.topk_finalists:
-                finalists = order[: self.topk_finalists]
-                limit = venv.envs[0].spec.max_episode_steps if venv.envs[0].spec is not None else None
-                if limit is None:
-                    raise ValueError("topk_finalists plays whole episodes: the online env needs a time limit")
-                finals = []
+                assert limit is not None
+                finalists, finals = order[: self.topk_finalists], []
                 for i in finalists.tolist():
                     model = self.pool_algorithm.load(io.BytesIO(self.pool[i].model_bytes), device=self.device)
                     score, seen = self._short_rollouts(model, venv, self.topk_finalist_episodes, int(limit))
