@@ -151,6 +151,11 @@ midi:
   n_online_policies: 3
   topk_horizon: 500               # cut at 100 steps the rollouts rank a policy that moves and then falls above one that stays up:
                                   # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
+  # Not in the paper, by measurement: one cut rollout misranks the top of a strong pool (midi seed 0's first choice
+  # scores 11.8 alone, its next two 22.8 and 27.8; the 3 best each playing 2 whole episodes rank them 22.8, 27.8,
+  # 11.8: benchmarks/results/topk_replay-midi*.md); mini-ablation-finalists: same 27.5 +- 7.0 vs 22.9 +- 7.0.
+  topk_finalists: 3
+  topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=1000)"
   model_train_freq: 1000
   online_rollout_batch_size: 10000
@@ -162,6 +167,10 @@ midi:
   keep_pool_policies: true
   bandit_horizon: 100
   warm_start_bandit: true
+  # Not in the paper, by measurement (benchmarks/results/mini-ablation-k, Hopper random, 3 seeds): with K_on = 3 the
+  # bandit's per-state choice between kept policies wanders (same 7.7 +- 3.7, novel 17.8 +- 7.7); deployed on episode
+  # returns K = 3 scores K = 1's 22.9 +- 7.0 / 24.1 +- 6.8 in every seed. Fine-tuning still follows the bandit.
+  deployment_choice: 'returns'
 
 # Minutes on 2 CPU cores: the whole pipeline, scaled (PROTOCOL.md). Offline: 5 x (18 + 2 x 1) x 200 = 20,000 MOSAIC
 # updates (4,000 per vector, 1/50 of Table 6's: offline_tau x 50, capped, and the offline temperature's rate x 50) and 10
@@ -186,6 +195,11 @@ mini:
   n_online_policies: 1
   topk_horizon: 500               # cut at 100 steps the rollouts rank a policy that moves and then falls above one that stays up:
                                   # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
+  # Not in the paper, by measurement (benchmarks/results/mini-ablation-finalists, Hopper random, 3 seeds): the 3 best
+  # by the cut rollouts each play 2 whole episodes, the top K ranked by those: same 27.5 +- 7.0 vs 22.9 +- 7.0 (one
+  # seed 32.0 vs 18.3, five runs equal), novel equal, for 2,400-3,800 more selection steps.
+  topk_finalists: 3
+  topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000

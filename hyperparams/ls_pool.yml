@@ -97,6 +97,8 @@ midi:
   n_timesteps: 30000
   n_online_policies: 3
   topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
+  topk_finalists: 3               # as hip3.yml's (benchmarks/results/topk_replay-midi*.md, mini-ablation-finalists)
+  topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=1000)"
   model_train_freq: 1000
   online_rollout_batch_size: 10000
@@ -104,6 +106,7 @@ midi:
   keep_pool_policies: true        # as hip3.yml's (benchmarks/results/mini-ablation-arms)
   bandit_horizon: 100
   warm_start_bandit: true
+  deployment_choice: 'returns'    # as hip3.yml's (benchmarks/results/mini-ablation-k)
 
 # hip3.yml's mini: offline 5 x (18 + 2 x 1) x 200 = 20,000 SAC updates and 10 policies; online 10,000 real steps with 5
 # updates each. The paper's five penalties.
@@ -120,6 +123,8 @@ mini:
   n_timesteps: 10000
   n_online_policies: 1             # as hip3.yml's (benchmarks/results/mini-ablation-k)
   topk_horizon: 500               # as hip3.yml's (benchmarks/results/topk)
+  topk_finalists: 3               # as hip3.yml's (benchmarks/results/mini-ablation-finalists)
+  topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=500)"
   model_train_freq: 1000
   online_rollout_batch_size: 5000

@@ -2,6 +2,7 @@ import dataclasses
 import glob
 import json
 import os
+import shutil
 
 import pandas as pd
 import pytest
@@ -21,6 +22,7 @@ from sb3_hip3.benchmark import (
     finished_twin,
     hip3_standing,
     is_done,
+    jobs_to_run,
     main,
     method_settings,
     plan,
@@ -92,6 +94,22 @@ def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
     after = done_stamps(root)
     assert {path for path in after if after[path] != stamps.get(path)} == {unfinished}
 
+    # A fresh clone (results without their artifacts) rebuilds nothing while every online job is done...
+    shutil.rmtree(os.path.join(root, "artifacts"))
+    stamps = done_stamps(root)
+    run_benchmark("smoke", out, cells=CELL, seeds=(0,), methods=methods, jobs=2, progress_bar=False)
+    assert done_stamps(root) == stamps and not os.path.exists(os.path.join(root, "artifacts"))
+    # ... and only what an unfinished job reads: HiP3's ensemble and pool, not MOPO's policy.
+    unfinished = os.path.join(root, "jobs", "online-hip3-hopper-random-same-seed0", "done.json")
+    os.remove(unfinished)
+    run_benchmark("smoke", out, cells=CELL, seeds=(0,), methods=methods, jobs=2, progress_bar=False)
+    after = done_stamps(root)
+    rebuilt = {"ensemble-hopper-random-seed0", "offline-hip3-hopper-random-seed0", "online-hip3-hopper-random-same-seed0"}
+    assert {path for path in after if after[path] != stamps.get(path)} == {
+        os.path.join(root, "jobs", name, "done.json") for name in rebuilt
+    }
+    assert not glob.glob(os.path.join(artifacts, "mopo_mbpo-*"))
+
 
 def test_ablation_variants_share_the_offline_pool(tmp_path):
     layout = Layout(str(tmp_path), None, "smoke")
@@ -160,6 +178,39 @@ def test_a_missing_artifact_makes_its_job_run_again(tmp_path):
     os.makedirs(os.path.dirname(layout.ensemble_path("Hopper-v4", "random", 0)))
     open(layout.ensemble_path("Hopper-v4", "random", 0), "w").write("model")
     assert is_done(job, layout)
+
+
+def _write_done(layout, job, **content):
+    os.makedirs(layout.job_dir(job), exist_ok=True)
+    done = {"job": dataclasses.asdict(job), "settings_hash": settings_hash(job, layout.preset), **content}
+    with open(os.path.join(layout.job_dir(job), "done.json"), "w") as file:
+        json.dump(done, file)
+
+
+def test_a_fresh_clone_rebuilds_only_the_artifacts_a_job_to_run_reads(tmp_path):
+    layout = Layout(str(tmp_path / "smoke"), None, "smoke", results_root=str(tmp_path))
+    # A clone: the dataset is there, the ensemble's and the pool's results are current but their artifacts are gone.
+    os.makedirs(os.path.dirname(layout.dataset_path("Hopper-v4", "random")))
+    open(layout.dataset_path("Hopper-v4", "random"), "w").write("data")
+    ensemble, offline = Job("ensemble", "", "Hopper-v4", "random", 0), Job("offline", "hip3", "Hopper-v4", "random", 0)
+    for job in (Job("dataset", "", "Hopper-v4", "random", 0), ensemble, offline):
+        _write_done(layout, job)
+    # The same-task run is finished in an ablation, by a variant of the grid's settings.
+    twin = Job("online", "hip3", "Hopper-v4", "random", 0, "same", "finalists=0", (("topk_finalists", 0),))
+    _write_done(Layout(str(tmp_path / "smoke-ablation-finalists"), None, "smoke"), twin, records=[])
+    same = Job("online", "hip3", "Hopper-v4", "random", 0, "same")
+    assert finished_twin(same, layout) is not None
+
+    stages = plan("smoke", CELL, ("same",), (0,), ("hip3",), None, layout)
+    needs = prerequisites(stages)
+    assert needs[same] == {ensemble, offline}
+    # Copying the twin reads nothing: no model fit, no pool.
+    assert jobs_to_run(stages, needs, layout) == [same] and needs[same] == set()
+
+    stages = plan("smoke", CELL, ("same", "novel"), (0,), ("hip3",), None, layout)
+    novel = dataclasses.replace(same, task="novel")
+    # The novel task has no twin: its ensemble and pool are rebuilt (the dataset is there).
+    assert jobs_to_run(stages, prerequisites(stages), layout) == [ensemble, offline, same, novel]
 
 
 def test_a_job_of_other_settings_runs_again_and_leaves_the_report(tmp_path):

@@ -469,7 +469,12 @@ def test_top_k_finalists_are_ranked_on_their_whole_episodes(offline_hip3, monkey
     # Stage 2 plays only the finalists, each 4 whole episodes (to Hopper's time limit of 1000 steps).
     assert calls[:4] == [(i, TINY_HIP3["topk_rollouts"], TINY_HIP3["topk_horizon"]) for i in range(4)]
     assert calls[4:] == [(i, 4, 1000) for i in (1, 2, 0)]
-    for bad in ({"topk_finalists": 1}, {"topk_finalists": 3, "topk_method": "pareto"}, {"topk_finalist_episodes": 0}):
+    # Fewer finalists than K are raised to K: the second stage ranks every policy it selects (here 2, 1 reranked).
+    first, calls = iter([1.0, 3.0, 2.0, 0.0]), []
+    monkeypatch.setattr(offline_hip3, "topk_finalists", 1)
+    chosen, _, _, _ = offline_hip3._select_online_policies(offline_hip3._online_vec_env(gym.make("Hopper-v4")))
+    assert calls[4:] == [(i, 4, 1000) for i in (1, 2)] and [model.index for model in chosen] == [2, 1]
+    for bad in ({"topk_finalists": -1}, {"topk_finalists": 3, "topk_method": "pareto"}, {"topk_finalist_episodes": 0}):
         with pytest.raises(ValueError, match="topk_finalist"):
             HiP3("Hopper-v4", **{**TINY_HIP3, **bad})
 

@@ -53,7 +53,14 @@ from sb3_hip3.benchmark.report import (
     write_report,
 )
 from sb3_hip3.benchmark.runners import POOL_EPISODES, build_hip3, execute, run_offline_job, run_online_job
-from sb3_hip3.benchmark.schedule import ablation_variants, check_ablation, plan, prerequisites, run_benchmark
+from sb3_hip3.benchmark.schedule import (
+    ablation_variants,
+    check_ablation,
+    jobs_to_run,
+    plan,
+    prerequisites,
+    run_benchmark,
+)
 from sb3_hip3.benchmark.settings import (
     METHOD_REVISIONS,
     METHOD_SETTINGS,
@@ -76,7 +83,7 @@ __all__ = [
     "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout",
     "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch",
     "default_variant", "execute", "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done",
-    "job_settings", "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites",
+    "job_settings", "jobs_to_run", "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites",
     "preset_settings", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table",
     "switch_summary", "write_report",
 ]  # fmt: skip

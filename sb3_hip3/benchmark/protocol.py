@@ -43,12 +43,21 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "K=3, deployed on returns": {"n_online_policies": 3, "deployment_choice": "returns"},
     },
     # Alg. 1 line 15 in one stage (rollouts cut at topk_horizon) or with a second: the 3 best play 2 whole episodes each.
-    "finalists": {"finalists=0": {}, "finalists=3, 2 episodes": {"topk_finalists": 3, "topk_finalist_episodes": 2}},
+    "finalists": {
+        "finalists=0": {"topk_finalists": 0},
+        "finalists=3, 2 episodes": {"topk_finalists": 3, "topk_finalist_episodes": 2},
+    },
     "refvec": {f"refvec={n}": {"n_reference_vectors": n} for n in (2, 4, 5)},
     "pool": {"with pool": {}, "without pool": {"n_reference_vectors": 1, "n_online_policies": 1}},
-    # Without the kept-policy guard and the warm start, which read the online selection's rollouts the others lack.
+    # Without the kept-policy guard, the warm start and the second stage, which read the online selection's rollouts
+    # the others lack.
     "topk": {
-        f"topk={method}": {"topk_method": method, "keep_pool_policies": False, "warm_start_bandit": False}
+        f"topk={method}": {
+            "topk_method": method,
+            "keep_pool_policies": False,
+            "warm_start_bandit": False,
+            "topk_finalists": 0,
+        }
         for method in ("online", "pareto", "model", "fqe")
     },
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},

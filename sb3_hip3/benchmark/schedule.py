@@ -28,7 +28,7 @@ from sb3_hip3.benchmark.protocol import (
 from sb3_hip3.benchmark.report import collect_pools, collect_runs, collect_switch, write_report
 from sb3_hip3.benchmark.runners import execute
 from sb3_hip3.benchmark.settings import preset_settings
-from sb3_hip3.benchmark.store import Layout, is_done
+from sb3_hip3.benchmark.store import Layout, finished_twin, has_current_result, is_done
 from sb3_hip3.common.parallel import process_executor, ray_executor
 from sb3_hip3.peers import ensure_d3rlpy_venv
 from sb3_hip3.recipes import make_pool_builder
@@ -96,6 +96,28 @@ def prerequisites(stages: Sequence[Sequence[Job]]) -> dict[Job, set[Job]]:
             needs[job] = {other for other in earlier if _serves(other, job)}
         earlier.extend(stage)
     return needs
+
+
+def jobs_to_run(stages: Sequence[Sequence[Job]], needs: dict[Job, set[Job]], layout: Layout) -> list[Job]:
+    """
+    The jobs of ``stages`` to run, in plan order (a free worker takes the earliest stage's job whose prerequisites are
+    done): those without a current result, and those whose result is current but whose artifact is gone (a fresh
+    clone: results are committed without their artifacts) only where a job that runs reads it. An online job that
+    copies a finished twin (:func:`~sb3_hip3.benchmark.store.finished_twin`) reads nothing: its prerequisites are
+    dropped from ``needs``, so a fresh clone copies it without rebuilding its ensemble and pool.
+    """
+    pending = [job for stage in stages for job in stage if not is_done(job, layout)]
+    for job in pending:
+        if job.kind == "online" and finished_twin(job, layout) is not None:
+            needs[job] = set()
+    needed = {job for job in pending if not has_current_result(job, layout)}
+    frontier = list(needed)
+    while frontier:
+        for earlier in needs[frontier.pop()]:
+            if earlier not in needed and not is_done(earlier, layout):
+                needed.add(earlier)
+                frontier.append(earlier)
+    return [job for job in pending if job in needed]
 
 
 def _serves(earlier: Job, job: Job) -> bool:
@@ -205,8 +227,7 @@ def run_benchmark(
         inputs.add(ensure_d3rlpy_venv())
     stages = plan(preset, cells, tasks, seeds, methods, ablation, layout, variants)
     needs = prerequisites(stages)
-    # In plan order, so that a free worker takes the earliest stage's job whose prerequisites are done.
-    waiting = [job for stage in stages for job in stage if not is_done(job, layout)]
+    waiting = jobs_to_run(stages, needs, layout)
     finished = set(needs) - set(waiting)
     bar = tqdm(total=len(needs), desc="benchmark jobs", unit="job", disable=not progress_bar)
     bar.update(len(finished))

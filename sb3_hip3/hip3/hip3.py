@@ -139,15 +139,13 @@ def _check_online_departures(
             raise ValueError(f"{name} counts real episodes, an integer >= {least}: got {value!r}")
 
 
-def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: int, n_online_policies: int) -> None:
+def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: int) -> None:
     """A clear error for a second selection stage (HiP3's ``topk_finalists``) out of range or without real rollouts."""
     for name, value, least in (("topk_finalists", finalists, 0), ("topk_finalist_episodes", finalist_episodes, 1)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
             raise ValueError(f"{name} counts {name.split('_')[-1]}, an integer >= {least}: got {value!r}")
     if finalists and topk_method != "online":
         raise ValueError("topk_finalists is a second stage of the real rollouts' selection: needs topk_method='online'")
-    if 0 < finalists < n_online_policies:
-        raise ValueError(f"topk_finalists ({finalists}) must be 0 or at least n_online_policies ({n_online_policies})")
 
 
 def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str) -> None:
@@ -271,7 +269,8 @@ class HiP3:
     :param topk_finalists: F: with ``topk_method="online"``, a second stage of the selection: the F best by their
         rollouts cut at ``topk_horizon`` each play ``topk_finalist_episodes`` more real episodes, whole (to their end
         or the env's time limit, counted in the budget and stored in D_E as the first stage's), and the top K are the
-        finalists with the best mean return over those; 0 (default, Alg. 1 line 15): one stage. F >= K. Not in the
+        finalists with the best mean return over those; 0 (default, Alg. 1 line 15): one stage. An F below K counts
+        as K, so that the second stage ranks every policy it selects (an ablation over K keeps one F). Not in the
         paper: one rollout cut at ``topk_horizon`` ranks a policy that earns fast and falls above one that stands,
         and one episode is noisy (``benchmarks/results/midi/FINDINGS.md``, ``benchmarks/results/topk*``).
     :param topk_finalist_episodes: R >= 1, the whole episodes each finalist plays.
@@ -391,7 +390,7 @@ class HiP3:
             deployment_test_every,
             deployment_window,
         )
-        _check_topk_finalists(topk_method, topk_finalists, topk_finalist_episodes, n_online_policies)
+        _check_topk_finalists(topk_method, topk_finalists, topk_finalist_episodes)
         if warm_start_bandit and topk_method != "online":
             raise ValueError("warm_start_bandit learns from the top-K selection's real rollouts: needs topk_method='online'")
         if keep_pool_policies and not warm_start_bandit:
@@ -887,7 +886,7 @@ class HiP3:
             order = np.argsort(-np.asarray(scores), kind="stable")
             if self.topk_finalists:
                 assert limit is not None
-                finalists, finals = order[: self.topk_finalists], []
+                finalists, finals = order[: max(self.topk_finalists, k)], []
                 for i in finalists.tolist():
                     model = self.pool_algorithm.load(io.BytesIO(self.pool[i].model_bytes), device=self.device)
                     score, seen = self._short_rollouts(model, venv, self.topk_finalist_episodes, int(limit))

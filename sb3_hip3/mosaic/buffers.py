@@ -95,4 +95,4 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
             self.uncertainties[batch_inds, env_indices].reshape(-1, 1),
         )
-        return MultiObjectiveReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        return MultiObjectiveReplayBufferSamples(*(self.to_torch(np.asarray(item)) for item in data))
