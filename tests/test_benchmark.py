@@ -409,6 +409,12 @@ def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
          for m in ("hip3", "hip3[other]")]
     )  # fmt: skip
     assert "hip3 ties (24.1 ± 6.8 (n=3) vs hip3[other]" in "\n".join(hip3_standing(tied))
+    # A cell only the baselines have finished is counted as waiting, not as a loss.
+    waiting = pd.concat([tied, tied.assign(task="same", method=["sac", "mbpo"])])
+    assert "hip3 has the best mean in 0 of 1 cells, by more than the seeds' spread in 0 (1 of the table's 2 cells wait" in (
+        "\n".join(hip3_standing(waiting))
+    )
+    assert "No cell has finished runs of both hip3 and another method yet." in hip3_standing(tied[tied["method"] == "hip3"])
 
 
 def test_an_ablations_pools_are_reported_per_variant(tmp_path):

@@ -173,11 +173,12 @@ def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
     """
     lines = [f"## Where {method} wins and where it loses", ""]
     cells = list(table.groupby(["env", "dataset", "task"]))
-    wins = clear = 0
+    wins = clear = compared = 0
     for (env, dataset, task), cell in cells:
         ours, others = cell[cell["method"] == method], cell[cell["method"] != method]
         if ours.empty or others.empty:
             continue
+        compared += 1
         mine, best_other = ours.iloc[0], others.loc[others["mean"].idxmax()]
         margin = float(mine["mean"] - best_other["mean"])
         spread = float(np.nan_to_num(mine["std"]) + np.nan_to_num(best_other["std"]))
@@ -195,7 +196,16 @@ def hip3_standing(table: pd.DataFrame, method: str = "hip3") -> list[str]:
             f"- {env} {dataset}, {task} task: {method} {verdict} ({_mean_std(mine)} vs {best_other['method']} "
             f"{_mean_std(best_other)}, {margin:+.1f} points{caveat})."
         )
-    lines.insert(2, f"{method} has the best mean in {wins} of {len(cells)} cells, by more than the seeds' spread in {clear}.")
+    # A cell without both a run of the method and one of another is no loss: it is not compared yet.
+    missing = len(cells) - compared
+    pending = f" ({missing} of the table's {len(cells)} cells wait for a finished run of {method} or of another method)"
+    standing = (
+        f"{method} has the best mean in {wins} of {compared} cells, by more than the seeds' spread in {clear}"
+        f"{pending if missing else ''}."
+        if compared
+        else f"No cell has finished runs of both {method} and another method yet."
+    )
+    lines.insert(2, standing)
     lines.insert(3, "")
     return lines
 
