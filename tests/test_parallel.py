@@ -11,7 +11,7 @@ import pytest
 from conftest import TINY_HIP3, as_offline_dataset, hopper_random_transitions
 
 import sb3_hip3.common.parallel as parallel
-from sb3_hip3.benchmark import execute, main
+from sb3_hip3.benchmark import execute, main, run_benchmark
 from sb3_hip3.benchmark import schedule as benchmark_schedule
 from sb3_hip3.common.parallel import RayExecutor, check_workers_see, connect_ray
 from sb3_hip3.hip3 import HiP3
@@ -58,11 +58,11 @@ def _always_raises(folder):
     raise ValueError("bad input for this job")
 
 
-def _execute_or_die(folder, victim, job, layout, preset, device):
+def _execute_or_die(folder, victim, job, layout, preset, device, pool_jobs):
     """The benchmark's job runner, except that ``victim``'s worker dies at its first attempt."""
     if _count_attempt(folder, job.name) == 1 and job.name == victim:
         os._exit(1)
-    return execute(job, layout, preset, device)
+    return execute(job, layout, preset, device, pool_jobs)
 
 
 def test_a_task_whose_worker_died_runs_again(local_ray, tmp_path):
@@ -187,3 +187,20 @@ def test_a_benchmark_job_whose_worker_died_runs_again_and_no_finished_one_does(l
     benchmark_schedule.run_benchmark("smoke", out, **kwargs)
     assert {name: os.path.getsize(attempts / name) for name in os.listdir(attempts)} == counts
     assert len(glob.glob(os.path.join(out, "smoke", "jobs", "*", "done.json"))) == 2
+
+
+@pytest.mark.slow
+def test_a_pool_built_in_two_processes_is_the_pool_built_in_one(tmp_path):
+    pools = {}
+    for pool_jobs in (1, 2):
+        out = tmp_path / f"pool-jobs-{pool_jobs}"
+        run_benchmark(
+            "smoke", str(out), cells=[("Hopper-v4", "random")], tasks=("same",), seeds=(0,), methods=("hip3",),
+            jobs=1, progress_bar=False, pool_jobs=pool_jobs,
+        )  # fmt: skip
+        pools[pool_jobs] = pd.read_csv(out / "smoke" / "pools.csv")
+    assert len(pools[1]) == 4
+    # Every vector's policies, their model-rollout objectives and real returns, to the bit.
+    pd.testing.assert_frame_equal(pools[2], pools[1])
+    with pytest.raises(ValueError, match="pool_jobs counts processes"):
+        run_benchmark("smoke", str(tmp_path / "bad"), pool_jobs=0)

@@ -24,6 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation", choices=sorted(ABLATIONS), default=None)
     parser.add_argument("--variants", nargs="+", default=None, help="with --ablation: its variants to run, e.g. K=1 K=3")
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (one torch thread each)")
+    parser.add_argument(
+        "--pool-jobs", type=int, default=1, help="processes per HiP3 / LS-pool offline job, one per reference vector at most"
+    )
     parser.add_argument("--device", default="cpu", help="PyTorch device of every job (default: %(default)s)")
     parser.add_argument(
         "--ray",
@@ -57,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         device=args.device,
         ray_address=args.ray,
         gpus_per_job=args.gpus_per_job,
+        pool_jobs=args.pool_jobs,
     )
     print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
     return 0

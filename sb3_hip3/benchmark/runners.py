@@ -43,8 +43,12 @@ def _sac_kwargs(settings: dict[str, Any]) -> dict[str, Any]:
     return {key: settings[key] for key in ("learning_rate", "batch_size", "gamma", "tau", "policy_kwargs")}
 
 
-def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> HiP3:
-    """The HiP3 (or LS pool) of ``job``'s method with the preset's settings, its run folder ``job``'s offline artifacts."""
+def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu", n_jobs: int = 1) -> HiP3:
+    """
+    The HiP3 (or LS pool) of ``job``'s method with the preset's settings, its run folder ``job``'s offline artifacts.
+
+    :param n_jobs: processes for its reference vectors (HiP3's ``n_jobs``: the same pool, built faster).
+    """
     settings = preset_settings(job.env_id, preset, job.overrides)  # all of it: HiP3 and the LS pool read every key
     settings.pop("n_timesteps")
     run_dir = layout.offline_dir(job)
@@ -58,7 +62,7 @@ def build_hip3(job: Job, layout: Layout, preset: str, device: str = "cpu") -> Hi
         # As many penalties as HiP3 has reference vectors in this preset: the same offline budget.
         penalties = load_hyperparams("ls_pool", job.env_id, preset=preset)["penalties"]
         settings["penalties"] = penalties[: settings.pop("n_reference_vectors")]
-    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": 1, "seed": job.seed, "device": device, "verbose": 0}
+    common: dict[str, Any] = {"run_dir": run_dir, "n_jobs": n_jobs, "seed": job.seed, "device": device, "verbose": 0}
     return make_pool_builder(job.method, job.env_id, settings, **common)
 
 
@@ -111,11 +115,15 @@ def mopo_training_kwargs(
     }
 
 
-def run_offline_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]] | None:
-    """The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``)."""
+def run_offline_job(job: Job, layout: Layout, preset: str, device: str, pool_jobs: int = 1) -> list[dict[str, Any]] | None:
+    """
+    The offline stage; a pool's job returns its :func:`~sb3_hip3.hip3.diagnostics.pool_table` (``pools.csv``).
+
+    :param pool_jobs: processes for a pool's reference vectors.
+    """
     dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
     if job.method in ("hip3", "ls_pool"):
-        hip3 = build_hip3(job, layout, preset, device).learn_offline(dataset)
+        hip3 = build_hip3(job, layout, preset, device, n_jobs=pool_jobs).learn_offline(dataset)
         assert hip3.pool is not None
         seed = evaluation_seed(job.seed)
         return pool_table(hip3.pool, job.env_id, n_episodes=POOL_EPISODES, seed=seed, algorithm=hip3.pool_algorithm)
@@ -185,8 +193,12 @@ def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[d
     )
 
 
-def execute(job: Job, layout: Layout, preset: str, device: str = "cpu") -> str:
-    """Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name."""
+def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_jobs: int = 1) -> str:
+    """
+    Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name.
+
+    :param pool_jobs: processes (of one torch thread each) for the reference vectors of a HiP3 or LS-pool offline job.
+    """
     th.set_num_threads(1)
     job_dir = layout.job_dir(job)
     os.makedirs(job_dir, exist_ok=True)
@@ -210,8 +222,11 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu") -> str:
     with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
         try:
-            runner = {"dataset": run_dataset_job, "ensemble": run_ensemble_job, "offline": run_offline_job}.get(job.kind)
-            records = run_online_job(job, layout, preset, device) if runner is None else runner(job, layout, preset, device)
+            if job.kind == "offline":
+                records = run_offline_job(job, layout, preset, device, pool_jobs)
+            else:
+                runner = {"dataset": run_dataset_job, "ensemble": run_ensemble_job}.get(job.kind, run_online_job)
+                records = runner(job, layout, preset, device)
         except Exception:
             traceback.print_exc()
             raise

@@ -190,6 +190,7 @@ def run_benchmark(
     device: str = "cpu",
     ray_address: str | None = None,
     gpus_per_job: float = 0.25,
+    pool_jobs: int = 1,
 ) -> pd.DataFrame:
     """
     Run (or resume) the benchmark and write ``runs.csv``, ``REPORT.md`` and the curves under ``<out_dir>/<preset>``.
@@ -203,8 +204,13 @@ def run_benchmark(
         once if it fails, on a local Ray (``"local"``) or the cluster at this address (``"auto"``, ``"<head>:6379"``),
         whose every node must see ``out_dir`` and ``data_dir`` at the same paths.
     :param gpus_per_job: with Ray and a CUDA ``device``, the share of a GPU each job asks for.
+    :param pool_jobs: processes for the reference vectors of each HiP3 (or LS-pool) offline job, besides ``jobs``:
+        the same pool, built in about 1 / min(pool_jobs, vectors) of the time where cores are free (``jobs=1,
+        pool_jobs=2`` runs one cell's chain on both of 2 cores).
     :return: the runs table (one row per evaluation of every finished online job).
     """
+    if pool_jobs < 1:
+        raise ValueError(f"pool_jobs counts processes, at least 1: got {pool_jobs}")
     unknown = set(methods) - set(METHODS)
     if unknown:
         raise ValueError(f"Unknown methods {sorted(unknown)}: expected some of {', '.join(METHODS)}")
@@ -239,7 +245,7 @@ def run_benchmark(
             ready = [job for job in waiting if needs[job] <= finished] if not failures else []
             for job in ready[: slots - len(running)]:
                 waiting.remove(job)
-                running[executor.submit(execute, job, layout, preset, device)] = job
+                running[executor.submit(execute, job, layout, preset, device, pool_jobs)] = job
             if not running:
                 break
             done, _ = wait(running, return_when=FIRST_COMPLETED)
