@@ -205,8 +205,8 @@ def run_benchmark(
         whose every node must see ``out_dir`` and ``data_dir`` at the same paths.
     :param gpus_per_job: with Ray and a CUDA ``device``, the share of a GPU each job asks for.
     :param pool_jobs: processes for the reference vectors of each HiP3 (or LS-pool) offline job, besides ``jobs``:
-        the same pool, built in about 1 / min(pool_jobs, vectors) of the time where cores are free (``jobs=1,
-        pool_jobs=2`` runs one cell's chain on both of 2 cores).
+        the same pool, sooner where cores are free (``jobs=1, pool_jobs=2`` gives one cell's pool both of 2 cores;
+        ``benchmarks/results/pool.md``: 5 vectors at 128 units in 111 s on one core, 86 s on two).
     :return: the runs table (one row per evaluation of every finished online job).
     """
     if pool_jobs < 1:
