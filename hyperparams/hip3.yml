@@ -197,7 +197,9 @@ mini:
                                   # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
   # Not in the paper, by measurement (benchmarks/results/mini-ablation-finalists, Hopper random, 3 seeds): the 3 best
   # by the cut rollouts each play 2 whole episodes, the top K ranked by those: same 27.5 +- 7.0 vs 22.9 +- 7.0 (one
-  # seed 32.0 vs 18.3, five runs equal), novel equal, for 2,400-3,800 more selection steps.
+  # seed 32.0 vs 18.3, five runs equal), novel equal, for 2,400-3,800 more selection steps. Open (#11): HalfCheetah
+  # never terminates, so its selection takes 10 x 500 + 3 x 2 x 1000 = 11,000 > n_timesteps real steps and its mini
+  # HiP3 job stops with that error; a preset value per env is the fix to make.
   topk_finalists: 3
   topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=500)"
