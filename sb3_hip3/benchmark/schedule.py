@@ -111,10 +111,11 @@ def jobs_to_run(stages: Sequence[Sequence[Job]], needs: dict[Job, set[Job]], lay
         if job.kind == "online" and finished_twin(job, layout) is not None:
             needs[job] = set()
     needed = {job for job in pending if not has_current_result(job, layout)}
+    rebuildable = set(pending) - needed
     frontier = list(needed)
     while frontier:
         for earlier in needs[frontier.pop()]:
-            if earlier not in needed and not is_done(earlier, layout):
+            if earlier in rebuildable and earlier not in needed:
                 needed.add(earlier)
                 frontier.append(earlier)
     return [job for job in pending if job in needed]

@@ -1,6 +1,6 @@
 """A replay buffer that stores MOSAIC's second objective next to SB3's scalar reward."""
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -88,11 +88,12 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
         # comes from the same (row, sub-env) cell as the rest of the transition.
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
         data = (
-            self._normalize_obs(self.observations[batch_inds, env_indices, :], env),
+            # Arrays in, arrays out (SB3 types _normalize_obs for dict observations too).
+            cast(np.ndarray, self._normalize_obs(self.observations[batch_inds, env_indices, :], env)),
             self.actions[batch_inds, env_indices, :],
-            self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env),
+            cast(np.ndarray, self._normalize_obs(self.next_observations[batch_inds, env_indices, :], env)),
             (self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(-1, 1),
             self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env),
             self.uncertainties[batch_inds, env_indices].reshape(-1, 1),
         )
-        return MultiObjectiveReplayBufferSamples(*(self.to_torch(np.asarray(item)) for item in data))
+        return MultiObjectiveReplayBufferSamples(*tuple(map(self.to_torch, data)))
