@@ -197,9 +197,7 @@ mini:
                                   # 500 picks the whole-episode best in 5 of 6 mini pools, for ~2,000 real steps (benchmarks/results/topk)
   # Not in the paper, by measurement (benchmarks/results/mini-ablation-finalists, Hopper random, 3 seeds): the 3 best
   # by the cut rollouts each play 2 whole episodes, the top K ranked by those: same 27.5 +- 7.0 vs 22.9 +- 7.0 (one
-  # seed 32.0 vs 18.3, five runs equal), novel equal, for 2,400-3,800 more selection steps. Open (#11): HalfCheetah
-  # never terminates, so its selection takes 10 x 500 + 3 x 2 x 1000 = 11,000 > n_timesteps real steps and its mini
-  # HiP3 job stops with that error; a preset value per env is the fix to make.
+  # seed 32.0 vs 18.3, five runs equal), novel equal, for 2,400-3,800 more selection steps.
   topk_finalists: 3
   topk_finalist_episodes: 2
   fqe_kwargs: "dict(n_steps=500)"
@@ -215,6 +213,12 @@ mini:
   warm_start_bandit: true
   eval_freq: 1000
   n_eval_episodes: 10             # PROTOCOL.md
+  # Per env (overrides the keys above there):
+  HalfCheetah-v4:
+    # HalfCheetah never terminates: the second stage would take 10 x 500 + 3 x 2 x 1000 = 11,000 real steps, more
+    # than the 10,000 of the budget; and what it corrects, a cut rollout rating a policy that falls later, cannot
+    # happen where no episode ends early. One stage: 5,000 steps.
+    topk_finalists: 0
 
 # Seconds: tests. Offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps.
 smoke:

@@ -12,10 +12,14 @@ and any ``conf_file`` alike)::
       offline_rollout_length: 5
     smoke:                   # presets: keys that override the env block
       n_timesteps: 300
+      HalfCheetah-v4:        # a preset's values for one env: override the preset's own keys on that env
+        n_timesteps: 500
 
 Resolving ``(algo, env_id, preset)`` takes the env block (a novel-task id such as ``HopperNovel-v4`` without a block of
-its own uses its base env's, ``Hopper-v4``), then, for a preset other than ``paper``, the preset block on top; the
-``paper`` preset is the env block itself, because the env blocks already are Table 6 with their per-env values.
+its own uses its base env's, ``Hopper-v4``), then, for a preset other than ``paper``, the preset block's keys on top,
+then the preset block's sub-block for the env (or its base env), if it has one; the ``paper`` preset is the env block
+itself, because the env blocks already are Table 6 with their per-env values. A key of a preset block that looks like
+an env id (``<Name>-v<N>``) names such a sub-block; no hyper-parameter's name has that form.
 A ``conf_file`` is resolved the same way and overrides the shipped file key by key (it may also define an env the
 shipped file lacks); ``overrides`` come last. Each layer's keys are checked against the algorithm's allowed keys.
 
@@ -140,6 +144,8 @@ ALLOWED_KEYS: dict[str, frozenset[str]] = {
 }
 
 _NOVEL_ID = re.compile(r"^(?P<name>.+)Novel(?P<version>-v\d+)$")
+#: A gymnasium id: how a preset block's per-env sub-block is told from its hyper-parameters.
+_ENV_ID = re.compile(r"^[A-Za-z][\w:/.]*-v\d+$")
 
 
 def default_hyperparams_dir() -> Path:
@@ -196,6 +202,33 @@ def _env_block(content: dict[str, Any], env_id: str, path: Path) -> tuple[str, d
     if base is not None and base in content:
         return f"{path}: {base} (base env of {env_id})", content[base]
     return None
+
+
+def _preset_layers(content: dict[str, Any], preset: str, env_id: str, path: Path) -> list[tuple[str, Mapping[str, Any]]]:
+    """
+    The layers one file's preset block adds for ``env_id``: its own keys, then its sub-block for the env (or its base
+    env), if any; none for ``paper`` (the env blocks are that preset) or a file without the preset.
+
+    :raises ValueError: for a per-env sub-block that is not a mapping.
+    """
+    if preset == "paper" or preset not in content:
+        return []
+    block = content[preset]
+    sub_blocks = {name: value for name, value in block.items() if _ENV_ID.match(str(name))}
+    for name, value in sub_blocks.items():
+        if not isinstance(value, dict):
+            raise ValueError(
+                f"{path}: preset {preset}: {name} must be a mapping of hyper-parameters (that env's values of the "
+                f"preset), got {type(value).__name__}"
+            )
+    layers: list[tuple[str, Mapping[str, Any]]] = [
+        (f"{path}: preset {preset}", {key: value for key, value in block.items() if key not in sub_blocks})
+    ]
+    env_block = _env_block(sub_blocks, env_id, path)
+    if env_block is not None:
+        name, values = env_block
+        layers.append((name.replace(f"{path}: ", f"{path}: preset {preset}: ", 1), values))
+    return layers
 
 
 def _check_keys(algo: str, block: Mapping[str, Any], source: str) -> None:
@@ -306,8 +339,7 @@ def load_hyperparams(
         if env_block is not None:
             layers.append(env_block)
             env_found = True
-        if preset != "paper" and preset in content:
-            layers.append((f"{path}: preset {preset}", content[preset]))
+        layers.extend(_preset_layers(content, preset, env_id, path))
     if not env_found:
         raise ValueError(
             f"No {algo} hyper-parameters for env {env_id!r} in {', '.join(map(str, paths))}; "

@@ -1,6 +1,7 @@
 import inspect
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 import yaml
 from torch import nn
@@ -320,6 +321,44 @@ def test_conf_file_overrides_with_the_same_layout(tmp_path):
     bad.write_text("- a\n- b\n")
     with pytest.raises(ValueError, match="mapping"):
         load_hyperparams("hip3", "Hopper-v4", conf_file=bad)
+
+
+def test_a_preset_block_can_set_values_for_one_env(tmp_path):
+    conf = write_yaml(
+        tmp_path / "conf.yml",
+        {
+            "Hopper-v4": {"kappa": 2.0},
+            "smoke": {"kappa": 3.0, "gradient_steps": 4, "Hopper-v4": {"kappa": 5.0}, "Walker2d-v4": {"tau": 0.03}},
+        },
+    )
+    # The preset's own key, then its sub-block for the env (or the novel id's base env); other envs keep the preset's.
+    for env_id in ("Hopper-v4", "HopperNovel-v4"):
+        smoke = load_hyperparams("hip3", env_id, "smoke", conf_file=conf)
+        assert (smoke["kappa"], smoke["gradient_steps"], smoke["tau"]) == (5.0, 4, 0.005)
+    assert load_hyperparams("hip3", "Hopper-v4", conf_file=conf)["kappa"] == 2.0
+    walker = load_hyperparams("hip3", "Walker2d-v4", "smoke", conf_file=conf)
+    assert (walker["kappa"], walker["tau"]) == (3.0, 0.03)
+    # A sub-block's keys are checked, and named by where they are.
+    write_yaml(conf, {"smoke": {"Hopper-v4": {"kapa": 1.0}}})
+    with pytest.raises(ValueError, match=r"'kapa'.*preset smoke: Hopper-v4"):
+        load_hyperparams("hip3", "Hopper-v4", "smoke", conf_file=conf)
+    write_yaml(conf, {"smoke": {"Hopper-v4": 1.0}})
+    with pytest.raises(ValueError, match="preset smoke: Hopper-v4 must be a mapping"):
+        load_hyperparams("hip3", "Walker2d-v4", "smoke", conf_file=conf)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+@pytest.mark.parametrize("algo", ("hip3", "ls_pool"))
+def test_every_presets_top_k_selection_fits_its_budget_on_halfcheetah(algo, preset):
+    # HalfCheetah never ends an episode early, so the selection takes its full count of real steps: the cut rollouts
+    # of every pool policy, then whole episodes of the finalists.
+    for env_id in ("HalfCheetah-v4", "HalfCheetahNovel-v4"):
+        params = load_hyperparams(algo, env_id, preset)
+        steps = params["n_offline_policies"] * params["topk_rollouts"] * params["topk_horizon"]
+        if params["topk_finalists"]:
+            finalists = max(params["topk_finalists"], params["n_online_policies"])
+            steps += finalists * params["topk_finalist_episodes"] * gym.spec("HalfCheetah-v4").max_episode_steps
+        assert steps < params["n_timesteps"], (env_id, steps)
 
 
 def test_yaml_anchor_merge_in_conf_file(tmp_path):
