@@ -168,6 +168,26 @@ def test_bad_arguments(tmp_path):
         main(["--only", "ant-random"])
 
 
+@pytest.mark.slow
+def test_a_failed_job_stops_only_the_jobs_that_read_it(tmp_path):
+    # A dataset that cannot be read fails its ensemble; HiP3 reads that ensemble, SAC reads nothing and still runs.
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    (data_dir / "hopper-random.npz").write_bytes(b"not an npz archive")
+    with pytest.raises(RuntimeError) as error:
+        run_benchmark(
+            "smoke", str(tmp_path / "out"), data_dir=str(data_dir), cells=CELL, tasks=("same",), seeds=(0,),
+            methods=("hip3", "sac"), jobs=1, progress_bar=False,
+        )  # fmt: skip
+    message = str(error.value)
+    assert "ensemble-hopper-random-seed0" in message.splitlines()[1]
+    assert message.splitlines()[-1] == (
+        "Not run, as they read what a failed job makes: offline-hip3-hopper-random-seed0, online-hip3-hopper-random-same-seed0"
+    )
+    runs = pd.read_csv(tmp_path / "out" / "smoke" / "runs.csv")
+    assert set(runs["method"]) == {"sac"} and runs["online_steps"].max() == 300
+
+
 def test_a_missing_artifact_makes_its_job_run_again(tmp_path):
     layout = Layout(str(tmp_path), None, "smoke")
     job = Job("ensemble", "", "Hopper-v4", "random", 0)

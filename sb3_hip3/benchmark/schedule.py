@@ -209,6 +209,8 @@ def run_benchmark(
         the same pool, sooner where cores are free (``jobs=1, pool_jobs=2`` gives one cell's pool both of 2 cores;
         ``benchmarks/results/pool.md``: 5 vectors at 128 units in 111 s on one core, 86 s on two).
     :return: the runs table (one row per evaluation of every finished online job).
+    :raises RuntimeError: after the report is written, when a job failed: naming each failure and its log, and the
+        jobs not run because they read what a failed job makes (every other job ran).
     """
     if pool_jobs < 1:
         raise ValueError(f"pool_jobs counts processes, at least 1: got {pool_jobs}")
@@ -242,8 +244,9 @@ def run_benchmark(
     with _job_executor(jobs, ray_address, device, gpus_per_job, out_dir, sorted(inputs)) as (executor, slots):
         running: dict[Future, Job] = {}
         while True:
-            # After a failure no job starts (its dependents would fail too); the running ones finish.
-            ready = [job for job in waiting if needs[job] <= finished] if not failures else []
+            # A failed job's dependents never become ready (what they read is missing); every other job still runs,
+            # so that one failure in a night's run does not stop the cells it does not touch.
+            ready = [job for job in waiting if needs[job] <= finished]
             for job in ready[: slots - len(running)]:
                 waiting.remove(job)
                 running[executor.submit(execute, job, layout, preset, device, pool_jobs)] = job
@@ -261,7 +264,8 @@ def run_benchmark(
     runs = collect_runs(layout)
     write_report(layout, runs, preset, ablation, command, pools=collect_pools(layout), switch=collect_switch(layout))
     if failures:
-        raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures))
+        skipped = f"\nNot run, as they read what a failed job makes: {', '.join(sorted(job.name for job in waiting))}"
+        raise RuntimeError("Benchmark jobs failed:\n" + "\n".join(failures) + (skipped if waiting else ""))
     return runs
 
 
