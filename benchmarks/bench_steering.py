@@ -1,11 +1,13 @@
 """
 What HiP3's reference vectors steer: per reference vector of a benchmark's HiP3 pools, the normalized objectives
-``(J_r, J_u)`` and the alignment Psi its own critics last logged in training (MOSAIC's ``train/J_r``, ``train/J_u``,
-``train/psi``), and per seed the Spearman rank correlation of v1 with the critics' J_r share ``J_r / (J_r + J_u)``
-next to that of v1 with the model-rollout ``J_r`` of the pool table (``pools.csv``, what issue #11's criterion reads)
-and with its J_r share; the rank correlation of the rollout ``J_r`` with ``J_u`` (a trade-off makes it negative; on a
-terminating task a policy that survives longer in the model earns more of both); and how far a vector's own
-snapshots, ``block_steps`` updates apart, lie from each other in real return against the whole pool's range.
+``(J_r, J_u)`` its own critics logged first and last in training and the last alignment Psi (MOSAIC's ``train/J_r``,
+``train/J_u``, ``train/psi``), with the share of its updates in the ascent stage (``train/stage``; the others are
+correction steps on the objective that lags behind v), and per seed the Spearman rank correlation of v1 with the
+critics' J_r share ``J_r / (J_r + J_u)`` next to that of v1 with the model-rollout ``J_r`` of the pool table
+(``pools.csv``, what issue #11's criterion reads) and with its J_r share; the rank correlation of the rollout ``J_r``
+with ``J_u`` (a trade-off makes it negative; on a terminating task a policy that survives longer in the model earns
+more of both); and how far a vector's own snapshots, ``block_steps`` updates apart, lie from each other in real
+return against the whole pool's range.
 
 Reads the offline artifacts a benchmark run left (no training); ``--ablation`` / ``--variant`` read an ablation's
 variant (its results root ``<preset>-ablation-<name>``), each ``--variant`` a table of its own.
@@ -26,7 +28,10 @@ from sb3_hip3.benchmark import ABLATIONS
 
 
 def critic_objectives(offline_dir: str) -> pd.DataFrame:
-    """One row per reference vector: v1 and the last logged normalized J_r, J_u and Psi of its training."""
+    """
+    One row per reference vector: v1, the first and last logged normalized J_r and J_u of its training, the last Psi,
+    and the ascent stage's share of its updates (the log's rows are means over equal blocks of updates).
+    """
     rows = []
     for name in sorted(os.listdir(offline_dir)):
         job_file = os.path.join(offline_dir, name, "job.json")
@@ -34,8 +39,14 @@ def critic_objectives(offline_dir: str) -> pd.DataFrame:
             continue
         with open(job_file) as file:
             v1 = json.load(file)["reference_vector"][0]
-        last = pd.read_csv(os.path.join(offline_dir, name, "logs", "progress.csv")).iloc[-1]
-        rows.append({"vector": name, "v1": v1, "J_r": last["train/J_r"], "J_u": last["train/J_u"], "psi": last["train/psi"]})
+        log = pd.read_csv(os.path.join(offline_dir, name, "logs", "progress.csv"))
+        first, last = log.iloc[0], log.iloc[-1]
+        rows.append(
+            {
+                "vector": name, "v1": v1, "J_r0": first["train/J_r"], "J_u0": first["train/J_u"], "J_r": last["train/J_r"],
+                "J_u": last["train/J_u"], "psi": last["train/psi"], "ascent": log["train/stage"].mean(),
+            }
+        )  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -64,8 +75,8 @@ def steering_tables(
         "",
         f"## {method}",
         "",
-        "| seed | vector | v1 | critic J_r | critic J_u | critic J_r share | last Psi |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | vector | v1 | critic J first | critic J_r | critic J_u | critic J_r share | last Psi | ascent share |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     summary = [
         "",
@@ -79,7 +90,8 @@ def steering_tables(
         table["share"] = table.J_r / (table.J_r + table.J_u)
         for row in table.itertuples():
             lines.append(
-                f"| {seed} | {row.vector} | {row.v1:.2f} | {row.J_r:.2f} | {row.J_u:.2f} | {row.share:.2f} | {row.psi:.3f} |"
+                f"| {seed} | {row.vector} | {row.v1:.2f} | ({row.J_r0:.2f}, {row.J_u0:.2f}) | {row.J_r:.2f} | {row.J_u:.2f} | "
+                f"{row.share:.2f} | {row.psi:.3f} | {row.ascent:.2f} |"
             )
         in_cell = (pools.env == cell.env_id) & (pools.dataset == cell.kind)
         pool = pools[in_cell & (pools.method == method) & (pools.seed == seed)]
