@@ -69,6 +69,9 @@ paper: &paper
   # Not a setting of the paper, how it is computed: 'process' trains each reference vector alone, 'batched' all of
   # them in one process as one batched network (sb3_hip3.mosaic.lockstep; benchmarks/results/pool.md).
   pool_trainer: 'process'
+  # Not in the paper: 'data' starts each vector's critics at the data's mean returns instead of 0 (SB3's); open
+  # (#11): measured offline on mini HalfCheetah random (benchmarks/results/critic_start.md), its ablation to run.
+  critic_init: 'zero'
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   # Every ensemble fit (offline on the dataset, online on D_E): MBPO's early stopping, no epoch cap.

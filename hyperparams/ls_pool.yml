@@ -34,6 +34,7 @@ paper: &paper
   bc_steps: 0                     # hip3.yml's
   snapshot_averaging: 0.0         # hip3.yml's
   pool_trainer: 'process'         # hip3.yml's; lockstep training is MOSAIC's, the LS pool's learners are SACs
+  critic_init: 'zero'             # hip3.yml's; the data start is MOSAIC's
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
   model_fit_kwargs: "dict(max_epochs=None)"
   model_eval_horizon: 100

@@ -15,6 +15,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
+from sb3_hip3.baselines import LinearScalarizationPool
 from sb3_hip3.common.bandits import LinUCB, PolicyExpansionBandit, make_bandit
 from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.pareto import non_dominated_mask
@@ -936,6 +937,36 @@ def test_behaviour_cloning_starts_every_policy_at_the_datas_actions(tmp_path, ho
     # A run without behaviour cloning describes its jobs as before the option existed (old run folders resume).
     with open(os.path.join(str(tmp_path), "bc0", "offline", "ref0", "job.json")) as file:
         assert "bc_steps" not in json.load(file)
+
+
+def test_critics_start_at_the_datas_mean_returns(tmp_path, hopper_dataset, monkeypatch):
+    # No MOSAIC gradient step: every snapshot's critics are where the option started them.
+    monkeypatch.setattr(MOSAIC, "train", lambda self, gradient_steps, batch_size=64: None)
+    start = {}
+    for critic_init in ("zero", "data"):
+        run_dir = str(tmp_path / critic_init)
+        hip3 = HiP3("Hopper-v4", run_dir=run_dir, critic_init=critic_init, **TINY_HIP3).learn_offline(hopper_dataset)
+        scale = hip3.objective_scale
+        start[critic_init] = np.array(
+            [MOSAIC.load(io.BytesIO(entry.model_bytes), device="cpu").estimate_objectives(hopper_dataset.observations)
+             for entry in hip3.pool]
+        )  # fmt: skip
+        with open(os.path.join(run_dir, "offline", "ref0", "job.json")) as file:
+            recorded = json.load(file)["mosaic_kwargs"]
+    # From 0 the stage logic reads Q = 0 at -lo / (hi - lo), outside the data's range where the signals are positive.
+    zero_image = [-scale.reward_bounds[0] / scale.reward_span, -scale.utility_bounds[0] / scale.utility_span]
+    np.testing.assert_allclose(start["zero"], np.tile(zero_image, (len(start["zero"]), 1)), atol=0.3)
+    # From the data: the average policy of the data, inside its range, as the job records it.
+    data_point = scale.normalize(*recorded["initial_q"])
+    assert all(0.0 < value < 1.0 for value in data_point)
+    np.testing.assert_allclose(start["data"], np.tile(data_point, (len(start["data"]), 1)), atol=0.3)
+    # The default describes its jobs as before the option existed (old run folders resume).
+    with open(os.path.join(str(tmp_path), "zero", "offline", "ref0", "job.json")) as file:
+        assert "initial_q" not in json.load(file)["mosaic_kwargs"]
+    with pytest.raises(ValueError, match="critic_init must be one of"):
+        HiP3("Hopper-v4", critic_init="behaviour")
+    with pytest.raises(ValueError, match="critic_init"):
+        LinearScalarizationPool("Hopper-v4", critic_init="data")
 
 
 def test_online_arguments_are_hip3_arguments_the_offline_stage_does_not_read():

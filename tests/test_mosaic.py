@@ -293,6 +293,36 @@ def test_save_load_round_trip(tmp_path):
     np.testing.assert_allclose(loaded.estimate_objectives(observations), model.estimate_objectives(observations))
 
 
+def test_critics_start_at_initial_q_and_learn_away_from_it(tmp_path):
+    observations = th.as_tensor(np.random.default_rng(0).uniform(-1, 1, (256, 1)), dtype=th.float32)
+    actions = th.as_tensor(np.random.default_rng(1).uniform(-1, 1, (256, 1)), dtype=th.float32)
+
+    def outputs(model, name):
+        with th.no_grad():
+            return th.cat(getattr(model, name)(observations, actions), dim=1)
+
+    default, started = make_mosaic(), make_mosaic(initial_q=(4.0, -3.0))
+    # SB3's initialization leaves every output near 0; the start puts each Q network's output at its value.
+    assert outputs(default, "critic").abs().max() < 1.5
+    assert (outputs(started, "critic") - 4.0).abs().max() < 1.5
+    assert (outputs(started, "critic_u") + 3.0).abs().max() < 1.5
+    for name in ("critic", "critic_u"):
+        th.testing.assert_close(outputs(started, f"{name}_target"), outputs(started, name))
+    # The objectives the stage logic reads start at the normalized start values, not at the image of Q = 0.
+    np.testing.assert_allclose(
+        started.estimate_objectives(observations.numpy()), started.normalize_objectives(4.0, -3.0), atol=0.8
+    )
+    # Training moves the critics toward the task's values: the one-step task's rewards and u_hat lie in [-1, 1].
+    started.learn(400)
+    assert outputs(started, "critic").mean() < 2.5 and outputs(started, "critic_u").mean() > -1.5
+    started.save(tmp_path / "started.zip")
+    loaded = MOSAIC.load(tmp_path / "started.zip", device="cpu")
+    assert tuple(loaded.initial_q) == (4.0, -3.0)
+    th.testing.assert_close(outputs(loaded, "critic"), outputs(started, "critic"))
+    with pytest.raises(ValueError, match="initial_q must be two finite numbers"):
+        make_mosaic(initial_q=(1.0, float("nan")))
+
+
 def test_works_on_any_vecenv_with_the_info_key():
     env = DummyVecEnv([OneStepTradeoffEnv, OneStepTradeoffEnv])
     model = MOSAIC("MlpPolicy", env, gamma=0.0, learning_starts=32, batch_size=32, seed=0, device="cpu")

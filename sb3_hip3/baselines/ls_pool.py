@@ -31,6 +31,8 @@ class LinearScalarizationPool(HiP3):
             raise ValueError("The LS pool's arms are SACs with one critic: online_objective must be 'reward'")
         if kwargs.get("pool_trainer", "process") != "process":
             raise ValueError("The LS pool's learners are SACs, which do not train in lockstep: pool_trainer must be 'process'")
+        if kwargs.get("critic_init", "zero") != "zero":
+            raise ValueError("critic_init starts MOSAIC's two critic pairs; the LS pool's SACs keep SB3's: use 'zero'")
         kwargs["n_reference_vectors"] = len(penalties)
         super().__init__(env_id, **kwargs)
         self.penalties = tuple(float(penalty) for penalty in penalties)

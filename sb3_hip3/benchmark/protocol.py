@@ -60,6 +60,8 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         }
         for method in ("online", "pareto", "model", "fqe")
     },
+    # Where each reference vector's critics start: at 0 (SB3's initialization, Alg. 2) or at the data's mean returns.
+    "critic_start": {"critics from 0": {"critic_init": "zero"}, "critics from the data": {"critic_init": "data"}},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
     "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
     # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).

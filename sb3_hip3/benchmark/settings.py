@@ -72,6 +72,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "bc_steps": 0,
     "snapshot_averaging": 0.0,
     "pool_trainer": "process",
+    "critic_init": "zero",
     "offline_ent_coef_learning_rate": None,
 }
 

@@ -47,7 +47,7 @@ from sb3_hip3.hip3.offline import (
     same_job,
 )
 from sb3_hip3.hip3.pool import ParetoPool, PoolEntry
-from sb3_hip3.hip3.scale import dataset_objective_scale
+from sb3_hip3.hip3.scale import dataset_mean_returns, dataset_objective_scale
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.objectives import ObjectiveScale
 
@@ -58,6 +58,8 @@ TOPK_METHODS = ("online", "pareto", "model", "fqe")
 ONLINE_OBJECTIVES = ("tradeoff", "reward")
 #: How the offline stage trains its reference vectors (see ``HiP3``'s pool_trainer).
 POOL_TRAINERS = ("process", "batched")
+#: Where each reference vector's critics start (see ``HiP3``'s critic_init).
+CRITIC_INITS = ("zero", "data")
 #: HiP3's constructor arguments that only :meth:`HiP3.finetune` reads (Alg. 1 lines 13-27: top-K, bandit, online Dyna
 #: and SAC, the evaluations): two HiP3s that differ in these build the same pool. Next to the constructor, so that a new
 #: argument is placed here or not where it is added.
@@ -148,8 +150,10 @@ def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: i
         raise ValueError("topk_finalists is a second stage of the real rollouts' selection: needs topk_method='online'")
 
 
-def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str) -> None:
+def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str, critic_init: str) -> None:
     """A clear error for each setting of how the reference vectors train that is out of range or cannot combine."""
+    if critic_init not in CRITIC_INITS:
+        raise ValueError(f"critic_init must be one of {CRITIC_INITS}, got {critic_init!r}")
     if bc_steps < 0:
         raise ValueError(f"bc_steps counts behaviour-cloning steps, >= 0: got {bc_steps}")
     if pool_trainer not in POOL_TRAINERS:
@@ -294,6 +298,13 @@ class HiP3:
         batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads): each vector
         keeps its own env, buffer, stage, temperature and optimizer state, and its snapshots are the same MOSAIC zips.
         The same algorithm either way, not the same random draws (so not the same pool bit for bit).
+    :param critic_init: where each reference vector's critics start: ``"zero"`` (Alg. 2, SB3's initialization:
+        outputs about 0) or ``"data"``, at the data's mean discounted returns ``(H mean r, H mean u_hat)`` over the
+        objective scale's dataset sample (MOSAIC's ``initial_q``; :func:`~sb3_hip3.hip3.scale.dataset_mean_returns`).
+        Not in the paper: the critics converge in about ``1 / (offline_tau (1 - gamma))`` updates, 5,000 in ``mini``
+        (4,000 per vector), and until then the stage logic reads ``Q = 0`` wherever the data's signals put it (mini
+        HalfCheetah random: ``J = (0.65, -0.64)``, every vector correcting toward J_u throughout;
+        ``benchmarks/results/critic_start.md``).
     The other parameters are named as in ``hyperparams/hip3.yml`` and Table 6.
     """
 
@@ -359,6 +370,7 @@ class HiP3:
         bc_steps: int = 0,
         snapshot_averaging: float = 0.0,
         pool_trainer: str = "process",
+        critic_init: str = "zero",
         eval_freq: int = 1000,
         n_eval_episodes: int = 10,
         run_dir: str | None = None,
@@ -402,7 +414,7 @@ class HiP3:
         if deployment_choice != "bandit" and not keep_pool_policies:
             raise ValueError(f"deployment_choice={deployment_choice!r} ranks kept pool policies: needs keep_pool_policies")
         check_executor(executor)
-        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, executor)
+        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, executor, critic_init)
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -446,6 +458,7 @@ class HiP3:
         self.bc_steps = bc_steps
         self.snapshot_averaging = snapshot_averaging
         self.pool_trainer = pool_trainer
+        self.critic_init = critic_init
         self.eval_freq, self.n_eval_episodes = eval_freq, n_eval_episodes
         self._run_dir = run_dir
         self.n_jobs = n_jobs or max(1, min(n_reference_vectors, len(os.sched_getaffinity(0))))
@@ -628,6 +641,11 @@ class HiP3:
         if self.offline_ent_coef_learning_rate is not None:
             # Only when set: the jobs recorded before this setting existed describe the same jobs.
             mosaic_kwargs["ent_coef_learning_rate"] = self.offline_ent_coef_learning_rate
+        if self.critic_init == "data":
+            assert self.ensemble is not None
+            mosaic_kwargs["initial_q"] = dataset_mean_returns(
+                self.ensemble, dataset, self.objective_scale, self.kappa_value, self.seed
+            )
         jobs = []
         for i, vector in enumerate(vectors):
             plus, minus = neighbour_vectors(vector, self.epsilon)

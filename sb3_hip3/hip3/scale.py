@@ -33,10 +33,32 @@ def dataset_objective_scale(
     :param seed: seed of the sample.
     :return: ``(kappa, scale)``.
     """
+    kappa_value, rewards, utilities, terminals = _dataset_signals(ensemble, dataset, kappa, seed)
+    return kappa_value, ObjectiveScale.from_transitions(rewards, utilities, terminals, gamma)
+
+
+def dataset_mean_returns(
+    ensemble: ProbabilisticEnsemble, dataset: OfflineDataset, scale: ObjectiveScale, kappa: float, seed: int | None = None
+) -> tuple[float, float]:
+    """
+    ``(J_r, J_u)`` of the data's average policy: the mean r and u_hat per step over the sample of
+    :func:`dataset_objective_scale` (the same ``seed``), each held for the scale's horizon H.
+
+    :param kappa: the temperature the scale was made with (units of u).
+    :return: ``(H mean r, H mean u_hat)``, in reward x steps and steps: MOSAIC's ``initial_q`` under HiP3's
+        ``critic_init="data"``.
+    """
+    _, rewards, utilities, _ = _dataset_signals(ensemble, dataset, kappa, seed)
+    return float(scale.horizon * rewards.mean()), float(scale.horizon * utilities.mean())
+
+
+def _dataset_signals(
+    ensemble: ProbabilisticEnsemble, dataset: OfflineDataset, kappa: float | str, seed: int | None
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """kappa, and r, u_hat and the terminations on a seeded sample of the dataset's transitions, each shape (n,)."""
     rng = np.random.default_rng(seed)
     n = len(dataset.rewards)
     rows = np.sort(rng.choice(n, size=min(n, SCALE_SAMPLE_SIZE), replace=False))
     uncertainty = ensemble.predict(dataset.observations[rows], dataset.actions[rows], deterministic=True)[2]
     kappa_value = auto_kappa(uncertainty) if kappa == "auto" else float(kappa)
-    utilities = np.exp(-uncertainty / kappa_value)
-    return kappa_value, ObjectiveScale.from_transitions(dataset.rewards[rows], utilities, dataset.terminals[rows], gamma)
+    return kappa_value, dataset.rewards[rows], np.exp(-uncertainty / kappa_value), dataset.terminals[rows]

@@ -1,7 +1,7 @@
 """MOSAIC: Multi-Objective Soft Actor-CritIC (HiP3 Algorithm 2), SB3's SAC with two objectives and a constraint."""
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -14,6 +14,7 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import get_parameters_by_name
 from stable_baselines3.sac import SAC
+from torch import nn
 from torch.nn import functional as F
 
 from sb3_hip3.common.mgda import min_norm_weights_from_gram
@@ -117,6 +118,22 @@ def polyak_update(parameters: Sequence[th.Tensor], target_parameters: Sequence[t
         th._foreach_add_(target_parameters, parameters, alpha=tau)
 
 
+def _check_objective_settings(
+    reward_bounds: tuple[float, float] | None,
+    utility_bounds: tuple[float, float] | None,
+    horizon: float | None,
+    initial_q: tuple[float, float] | None,
+) -> None:
+    """A clear error for an objective scale or a critic start MOSAIC cannot use."""
+    for name, bounds in (("reward_bounds", reward_bounds), ("utility_bounds", utility_bounds)):
+        if bounds is not None and not (len(bounds) == 2 and bounds[0] <= bounds[1]):
+            raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {bounds!r}")
+    if horizon is not None and not horizon >= 1.0:
+        raise ValueError(f"horizon must be a number of steps >= 1, got {horizon!r}")
+    if initial_q is not None and not (len(initial_q) == 2 and np.all(np.isfinite(np.asarray(initial_q, dtype=float)))):
+        raise ValueError(f"initial_q must be two finite numbers (Q_r, Q_u), got {initial_q!r}")
+
+
 class _SpacesOnlyEnv(gym.Env):
     """An env that only carries spaces: what SB3 needs to build a model that is saved, not trained."""
 
@@ -201,6 +218,14 @@ class MOSAIC(SAC):
         ``"actions"`` (MGDA-UB, cheaper; see step 4).
     :param ascent_scale: ``"mgda"`` (the ascent step's weights as MGDA gives them, Alg. 2) or ``"unit"`` (the same
         direction with ``|w_r| + |w_u| = 1``; see step 4). Logged: ``train/weight_r``, ``train/weight_u``.
+    :param initial_q: ``(Q_r, Q_u)`` in critic units (reward x steps, steps) at which both critic pairs and their
+        targets start: each Q network's output bias (its weights keep SB3's initialization, so the outputs start
+        within about 1 of it). ``None`` (Alg. 2): SB3's initialization, outputs about 0. Not in the paper: a
+        discounted value converges in about ``1 / (tau (1 - gamma))`` updates (5,000 at tau 0.02), and until then
+        the normalized J that picks the stage and the lagging objective reads ``Q = 0`` at
+        ``(-lo_r / (hi_r - lo_r), -lo_u / (hi_u - lo_u))``, wherever the data's signals lie; started at the data's
+        mean returns (HiP3's ``critic_init="data"``) it reads the data's average policy. The Bellman fixed point is
+        the same (``benchmarks/results/critic_start.md``).
     :param optimize_memory_usage: SAC's; only ``False`` (a clear error otherwise: the buffer needs every transition's
         own uncertainty).
     :param n_steps: SAC's n-step returns; only 1 (a clear error otherwise: Q_u's n-step target is not implemented).
@@ -227,6 +252,7 @@ class MOSAIC(SAC):
         ent_coef_learning_rate: float | None = None,
         ascent_gram: str = "parameters",
         ascent_scale: str = "mgda",
+        initial_q: tuple[float, float] | None = None,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -275,11 +301,7 @@ class MOSAIC(SAC):
             raise ValueError(f"ascent_gram must be one of {ASCENT_GRAMS}, got {ascent_gram!r}")
         if ascent_scale not in ASCENT_SCALES:
             raise ValueError(f"ascent_scale must be one of {ASCENT_SCALES}, got {ascent_scale!r}")
-        for name, bounds in (("reward_bounds", reward_bounds), ("utility_bounds", utility_bounds)):
-            if bounds is not None and not (len(bounds) == 2 and bounds[0] <= bounds[1]):
-                raise ValueError(f"{name} must be (lo, hi) with lo <= hi, got {bounds!r}")
-        if horizon is not None and not horizon >= 1.0:
-            raise ValueError(f"horizon must be a number of steps >= 1, got {horizon!r}")
+        _check_objective_settings(reward_bounds, utility_bounds, horizon, initial_q)
         if replay_buffer_class is None:
             replay_buffer_class = MultiObjectiveReplayBuffer
         if issubclass(replay_buffer_class, MultiObjectiveReplayBuffer):
@@ -328,6 +350,7 @@ class MOSAIC(SAC):
         self.ent_coef_learning_rate = checked_temperature_learning_rate(ent_coef_learning_rate)
         self.ascent_gram = ascent_gram
         self.ascent_scale = ascent_scale
+        self.initial_q = None if initial_q is None else (float(initial_q[0]), float(initial_q[1]))
         self.objective_scale: ObjectiveScale | None = None
         self._scale_refresh_rows = 0
         if _init_setup_model:
@@ -343,6 +366,19 @@ class MOSAIC(SAC):
             cap_entropy_coefficient(self.ent_coef_optimizer, self.log_ent_coef, self.max_ent_coef)
         if self.ent_coef_learning_rate is not None and self.ent_coef_optimizer is not None:
             fix_temperature_learning_rate(self.ent_coef_optimizer, self.ent_coef_learning_rate)
+        if self.initial_q is not None:
+            self._start_critics_at(*self.initial_q)
+
+    def _start_critics_at(self, q_r: float, q_u: float) -> None:
+        """Set each Q network's output bias to its objective's start value; the targets copy their critics."""
+        with th.no_grad():
+            for critic, target, value in ((self.critic, self.critic_target, q_r), (self.critic_u, self.critic_u_target, q_u)):
+                for q_network in critic.q_networks:
+                    # SB3's critics end in a linear layer: its bias is where the output starts.
+                    output_layer = cast(nn.Sequential, q_network)[-1]
+                    assert isinstance(output_layer, nn.Linear)
+                    output_layer.bias.fill_(value)
+                target.load_state_dict(critic.state_dict())
 
     def _create_aliases(self) -> None:
         super()._create_aliases()
