@@ -7,9 +7,10 @@ Why: a critic's target network follows its critic at rate tau, so a discounted v
 of about ``1 / (tau (1 - gamma))`` updates: 5,000 at tau 0.02, more than the 4,000 a mini reference vector gets. Until
 then the normalized J that chooses the stage (correction or ascent) and the lagging objective is pulled toward the
 image of Q = 0, ``(-lo_r / (hi_r - lo_r), -lo_u / (hi_u - lo_u))``, which depends on where the data's rewards and
-u_hat lie, not on the policy. The second variant starts each critic's output at ``H x mean`` of its per-step signal
-over the dataset sample that sets the objective scale (HiP3's ``dataset_objective_scale``): the value of the data's
-average policy, which the normalized space maps inside [0, 1]; the Bellman fixed point is unchanged.
+u_hat lie, not on the policy. The second variant (HiP3's ``critic_init="data"``: MOSAIC's ``initial_q``) starts each
+critic's output at ``H x mean`` of its per-step signal over the dataset sample that sets the objective scale
+(``sb3_hip3.hip3.scale.dataset_mean_returns``): the value of the data's average policy, which the normalized space
+maps inside [0, 1]; the Bellman fixed point is unchanged.
 
 Each run is the pool's own reference-vector job (its ``job.json``: the same settings, seed and budget) in a fresh
 folder, on the pool's ensemble and start states. Per run: the first and last normalized J its critics logged, the
@@ -25,9 +26,8 @@ import dataclasses
 import json
 import os
 import tempfile
-from typing import Any, ClassVar
+from typing import Any
 
-import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import real_return, write_table
@@ -36,45 +36,19 @@ from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
 from sb3_hip3.data import load_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.hip3.offline import ReferenceVectorJob, run_reference_vector_job
-from sb3_hip3.hip3.scale import SCALE_SAMPLE_SIZE
+from sb3_hip3.hip3.scale import dataset_mean_returns
 from sb3_hip3.mosaic import MOSAIC
+from sb3_hip3.mosaic.objectives import ObjectiveScale
 
 
-class DataStartMOSAIC(MOSAIC):
-    """MOSAIC whose Q_r and Q_u networks (and their targets) output :attr:`initial_values` at initialization."""
-
-    initial_values: ClassVar[tuple[float, float]] = (0.0, 0.0)
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        for critic, target, value in (
-            (self.critic, self.critic_target, self.initial_values[0]),
-            (self.critic_u, self.critic_u_target, self.initial_values[1]),
-        ):
-            with th.no_grad():
-                for q_network in critic.q_networks:
-                    q_network[-1].bias.fill_(value)
-            target.load_state_dict(critic.state_dict())
-
-
-def data_mean_returns(
-    dataset_path: str, env_id: str, ensemble: ProbabilisticEnsemble, mosaic_kwargs: dict, seed: int
-) -> tuple[float, float]:
-    """H x the mean r and u_hat per step over the scale's dataset sample (the draw of ``dataset_objective_scale``)."""
-    dataset = load_dataset(dataset_path, env_id=env_id)
-    rng = np.random.default_rng(seed)
-    n = len(dataset.rewards)
-    rows = np.sort(rng.choice(n, size=min(n, SCALE_SAMPLE_SIZE), replace=False))
-    uncertainty = ensemble.predict(dataset.observations[rows], dataset.actions[rows], deterministic=True)[2]
-    utilities = np.exp(-uncertainty / mosaic_kwargs["kappa"])
-    horizon = mosaic_kwargs["horizon"]
-    return float(horizon * dataset.rewards[rows].mean()), float(horizon * utilities.mean())
-
-
-def run_variant(recorded: dict[str, Any], offline_dir: str, algorithm: type[MOSAIC], job_dir: str) -> dict[str, Any]:
-    """One reference-vector job as ``recorded``, trained by ``algorithm`` in ``job_dir``; its log and last snapshot."""
+def run_variant(
+    recorded: dict[str, Any], offline_dir: str, initial_q: tuple[float, float] | None, job_dir: str
+) -> dict[str, Any]:
+    """A reference-vector job as ``recorded``, its critics at MOSAIC's ``initial_q``, in ``job_dir``: log, last snapshot."""
     names = {item.name for item in dataclasses.fields(ReferenceVectorJob)}
     settings = {key: value for key, value in recorded.items() if key in names}
+    if initial_q is not None:
+        settings["mosaic_kwargs"] = {**settings["mosaic_kwargs"], "initial_q": initial_q}
     for key in ("reference_vector", "plus", "minus"):
         settings[key] = tuple(settings[key])
     model_dir = os.path.join(os.path.dirname(offline_dir), "model")
@@ -83,7 +57,6 @@ def run_variant(recorded: dict[str, Any], offline_dir: str, algorithm: type[MOSA
         job_dir=job_dir,
         ensemble_path=os.path.join(model_dir, "ensemble.pt"),
         start_states_path=os.path.join(model_dir, "start_states.npy"),
-        algorithm=algorithm,
         device="cpu",
     )
     records = run_reference_vector_job(job)
@@ -117,14 +90,11 @@ def seed_table(cell: Any, dataset_path: str, seed: int, vectors: list[int], epis
     with open(os.path.join(offline_dir, f"ref{vectors[0]}", "job.json")) as file:
         mosaic_kwargs = json.load(file)["mosaic_kwargs"]
     ensemble = ProbabilisticEnsemble.load(os.path.join(os.path.dirname(offline_dir), "model", "ensemble.pt"), device="cpu")
-    # The scale's sample is HiP3's (drawn with the pool's seed).
-    DataStartMOSAIC.initial_values = data_mean_returns(dataset_path, cell.env_id, ensemble, mosaic_kwargs, seed)
-    (lo_r, hi_r), (lo_u, hi_u), horizon = (
-        mosaic_kwargs["reward_bounds"],
-        mosaic_kwargs["utility_bounds"],
-        mosaic_kwargs["horizon"],
-    )
-    q_r, q_u = DataStartMOSAIC.initial_values
+    scale = ObjectiveScale(mosaic_kwargs["reward_bounds"], mosaic_kwargs["utility_bounds"], mosaic_kwargs["horizon"])
+    # What HiP3(critic_init="data") computes: the scale's sample is drawn with the pool's seed.
+    dataset = load_dataset(dataset_path, env_id=cell.env_id)
+    q_r, q_u = dataset_mean_returns(ensemble, dataset, scale, mosaic_kwargs["kappa"], seed)
+    (lo_r, hi_r), (lo_u, hi_u), horizon = scale.reward_bounds, scale.utility_bounds, scale.horizon
     lines = [
         "",
         f"## Seed {seed}",
@@ -140,9 +110,9 @@ def seed_table(cell: Any, dataset_path: str, seed: int, vectors: list[int], epis
     for index in vectors:
         with open(os.path.join(offline_dir, f"ref{index}", "job.json")) as file:
             recorded = json.load(file)
-        for label, algorithm in (("zero", MOSAIC), ("data", DataStartMOSAIC)):
+        for label, initial_q in (("zero", None), ("data", (q_r, q_u))):
             with tempfile.TemporaryDirectory() as job_dir:
-                run = run_variant(recorded, offline_dir, algorithm, job_dir)
+                run = run_variant(recorded, offline_dir, initial_q, job_dir)
             log = run["log"]
             first, last = log.iloc[0], log.iloc[-1]
             ret = real_return(run["model"], cell.env_id, episodes)
