@@ -194,13 +194,16 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     return copy.deepcopy(_PARSED[key])
 
 
-def _env_block(content: dict[str, Any], env_id: str, path: Path) -> tuple[str, dict[str, Any]] | None:
-    """The block of one file for ``env_id`` (or its base env) with a name for error messages; ``None`` if it has none."""
+def _env_block(content: dict[str, Any], env_id: str, where: str) -> tuple[str, dict[str, Any]] | None:
+    """
+    The block of ``content`` for ``env_id`` (or its base env), named for error messages after ``where`` it lies (a
+    file, a file's preset block); ``None`` if it has none.
+    """
     if env_id in content:
-        return f"{path}: {env_id}", content[env_id]
+        return f"{where}: {env_id}", content[env_id]
     base = base_env_id(env_id)
     if base is not None and base in content:
-        return f"{path}: {base} (base env of {env_id})", content[base]
+        return f"{where}: {base} (base env of {env_id})", content[base]
     return None
 
 
@@ -213,21 +216,20 @@ def _preset_layers(content: dict[str, Any], preset: str, env_id: str, path: Path
     """
     if preset == "paper" or preset not in content:
         return []
-    block = content[preset]
+    block, where = content[preset], f"{path}: preset {preset}"
     sub_blocks = {name: value for name, value in block.items() if _ENV_ID.match(str(name))}
     for name, value in sub_blocks.items():
         if not isinstance(value, dict):
             raise ValueError(
-                f"{path}: preset {preset}: {name} must be a mapping of hyper-parameters (that env's values of the "
+                f"{where}: {name} must be a mapping of hyper-parameters (that env's values of the "
                 f"preset), got {type(value).__name__}"
             )
     layers: list[tuple[str, Mapping[str, Any]]] = [
-        (f"{path}: preset {preset}", {key: value for key, value in block.items() if key not in sub_blocks})
+        (where, {key: value for key, value in block.items() if key not in sub_blocks})
     ]
-    env_block = _env_block(sub_blocks, env_id, path)
+    env_block = _env_block(sub_blocks, env_id, where)
     if env_block is not None:
-        name, values = env_block
-        layers.append((name.replace(f"{path}: ", f"{path}: preset {preset}: ", 1), values))
+        layers.append(env_block)
     return layers
 
 
@@ -335,7 +337,7 @@ def load_hyperparams(
     for path in paths:
         content = _read_yaml(path)
         known_envs.update(name for name in content if name not in PRESETS)
-        env_block = _env_block(content, env_id, path)
+        env_block = _env_block(content, env_id, str(path))
         if env_block is not None:
             layers.append(env_block)
             env_found = True
