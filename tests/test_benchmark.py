@@ -19,6 +19,7 @@ from sb3_hip3.benchmark import (
     collect_runs,
     default_variant,
     execute,
+    finished_ensemble_twin,
     finished_twin,
     hip3_standing,
     is_done,
@@ -198,6 +199,51 @@ def test_a_missing_artifact_makes_its_job_run_again(tmp_path):
     os.makedirs(os.path.dirname(layout.ensemble_path("Hopper-v4", "random", 0)))
     open(layout.ensemble_path("Hopper-v4", "random", 0), "w").write("model")
     assert is_done(job, layout)
+
+
+def test_an_ensemble_fitted_elsewhere_to_the_same_data_is_copied_not_refitted(tmp_path, hopper_data, monkeypatch):
+    from conftest import as_offline_dataset
+
+    from sb3_hip3.benchmark import runners
+
+    data_dir = tmp_path / "data"
+    dataset = as_offline_dataset({key: value[:600] for key, value in hopper_data.items()})
+    dataset.save(data_dir / "hopper-random.npz")
+    job = Job("ensemble", "", "Hopper-v4", "random", 0)
+    grid = Layout(str(tmp_path / "smoke"), str(data_dir), "smoke", results_root=str(tmp_path))
+    execute(job, grid, "smoke")
+    with open(os.path.join(grid.job_dir(job), "done.json")) as file:
+        fitted = json.load(file)
+    (record,) = fitted["records"]
+    assert record["dataset_sha256"] == dataset.content_hash()
+    assert 0 < record["holdout_mse"] < float("inf")
+
+    # An ablation of the same preset and data takes the grid's model: no second fit.
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the ensemble was fitted again")
+
+    monkeypatch.setattr(runners, "fit_ensemble", no_fit)
+    ablation = Layout(str(tmp_path / "smoke-ablation-k"), str(data_dir), "smoke", results_root=str(tmp_path))
+    assert finished_ensemble_twin(job, ablation, record["dataset_sha256"]) == grid.ensemble_path("Hopper-v4", "random", 0)
+    execute(job, ablation, "smoke")
+    with open(os.path.join(ablation.job_dir(job), "done.json")) as file:
+        assert json.load(file)["records"] == fitted["records"]
+    with (
+        open(grid.ensemble_path("Hopper-v4", "random", 0), "rb") as a,
+        open(ablation.ensemble_path("Hopper-v4", "random", 0), "rb") as b,
+    ):
+        assert a.read() == b.read()
+    assert is_done(job, ablation)
+
+    # Other data (or another seed's settings) is no twin: that job fits its own model.
+    assert finished_ensemble_twin(job, ablation, "0" * 64) is None
+    assert finished_ensemble_twin(dataclasses.replace(job, seed=1), ablation, record["dataset_sha256"]) is None
+    other_data = Layout(str(tmp_path / "smoke-ablation-bandit"), str(tmp_path / "none"), "smoke", results_root=str(tmp_path))
+    as_offline_dataset({key: value[600:1200] for key, value in hopper_data.items()}).save(
+        other_data.dataset_path("Hopper-v4", "random")
+    )
+    with pytest.raises(AssertionError, match="fitted again"):
+        execute(job, other_data, "smoke")
 
 
 def _write_done(layout, job, **content):

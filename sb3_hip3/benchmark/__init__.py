@@ -75,15 +75,22 @@ from sb3_hip3.benchmark.settings import (
     preset_settings,
     settings_hash,
 )
-from sb3_hip3.benchmark.store import Layout, finished_results, finished_twin, has_current_result, is_done
+from sb3_hip3.benchmark.store import (
+    Layout,
+    finished_ensemble_twin,
+    finished_results,
+    finished_twin,
+    has_current_result,
+    is_done,
+)
 
 __all__ = [
     "ABLATIONS", "DATASET_FREE_METHODS", "DEFAULT_METHODS", "FAMILY_ENV_IDS", "METHODS", "METHOD_REVISIONS",
     "METHOD_SETTINGS", "NEUTRAL_SETTINGS", "ONLINE_ONLY_KEYS", "ONLINE_REVISIONS", "PEER_METHODS", "POOL_EPISODES",
-    "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout",
-    "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch",
-    "default_variant", "execute", "finished_results", "finished_twin", "has_current_result", "hip3_standing", "is_done",
-    "job_settings", "jobs_to_run", "main", "method_settings", "offline_updates", "plan", "pool_summary", "prerequisites",
-    "preset_settings", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table",
-    "switch_summary", "write_report",
+    "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job",
+    "Layout", "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs",
+    "collect_switch", "default_variant", "execute", "finished_ensemble_twin", "finished_results", "finished_twin",
+    "has_current_result", "hip3_standing", "is_done", "job_settings", "jobs_to_run", "main", "method_settings",
+    "offline_updates", "plan", "pool_summary", "prerequisites", "preset_settings", "run_benchmark",
+    "run_offline_job", "run_online_job", "settings_hash", "summary_table", "switch_summary", "write_report",
 ]  # fmt: skip

@@ -13,6 +13,7 @@ from dataclasses import asdict
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 from stable_baselines3.common.monitor import Monitor
 
@@ -21,7 +22,7 @@ from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
 from sb3_hip3.benchmark.protocol import PEER_METHODS, Job
 from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset_settings, settings_hash
-from sb3_hip3.benchmark.store import Layout, finished_twin, write_json
+from sb3_hip3.benchmark.store import Layout, finished_ensemble_twin, finished_twin, write_json
 from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, save_atomically
@@ -73,13 +74,30 @@ def run_dataset_job(job: Job, layout: Layout, preset: str, device: str) -> None:
     make_dataset(job.env_id, job.dataset, size, seed=0, cache_dir=cache).save(layout.dataset_path(job.env_id, job.dataset))
 
 
-def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> None:
+def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]]:
+    """
+    Fit the world model of ``job``'s dataset and seed, or copy the one another results folder fitted with the same
+    settings to the same data (:func:`~sb3_hip3.benchmark.store.finished_ensemble_twin`: a Hopper fit is 10-80 minutes).
+
+    :return: one record: the data's ``dataset_sha256`` and the elites' mean ``holdout_mse``.
+    """
     settings = preset_settings(job.env_id, preset)
     dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
-    ensemble = fit_ensemble(
-        job.env_id, dataset, settings["ensemble_kwargs"], settings["model_fit_kwargs"], seed=job.seed, device=device
-    )
-    ensemble.save(layout.ensemble_path(job.env_id, job.dataset, job.seed))
+    digest = dataset.content_hash()
+    path = layout.ensemble_path(job.env_id, job.dataset, job.seed)
+    fitted = finished_ensemble_twin(job, layout, digest)
+    if fitted is not None:
+        print(f"== the same settings and data as {fitted}: that model is copied")
+        with atomic_path(path) as tmp:
+            shutil.copyfile(fitted, tmp)
+        ensemble = ProbabilisticEnsemble.load(path, device=device)
+    else:
+        ensemble = fit_ensemble(
+            job.env_id, dataset, settings["ensemble_kwargs"], settings["model_fit_kwargs"], seed=job.seed, device=device
+        )
+        ensemble.save(path)
+    holdout_mse = float(np.mean(np.asarray(ensemble.holdout_mse)[ensemble.elites.cpu().numpy()]))
+    return [{"dataset_sha256": digest, "holdout_mse": holdout_mse}]
 
 
 def mopo_training_kwargs(

@@ -38,6 +38,14 @@ class Layout:
         here = os.path.abspath(self.root)
         return [(root, ablation) for root, ablation in roots if os.path.abspath(root) != here and os.path.isdir(root)]
 
+    def other_roots(self) -> list[str]:
+        """Every other results folder under ``results_root``, of any preset: those holding a ``jobs`` folder."""
+        if self.results_root is None or not os.path.isdir(self.results_root):
+            return []
+        here = os.path.abspath(self.root)
+        roots = (os.path.join(self.results_root, name) for name in sorted(os.listdir(self.results_root)))
+        return [root for root in roots if os.path.abspath(root) != here and os.path.isdir(os.path.join(root, "jobs"))]
+
     def dataset_path(self, env_id: str, kind: str) -> str:
         name = f"{env_family(env_id)}-{kind}.npz"
         if self.data_dir is not None and os.path.exists(os.path.join(self.data_dir, name)):
@@ -121,6 +129,31 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
             twin = replace(job, variant=variant, overrides=tuple(sorted(overrides.items())))
             if _without_identity(job_settings(twin, layout.preset)) == computes and is_done(twin, sibling):
                 return twin, sibling.job_dir(twin)
+    return None
+
+
+def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> str | None:
+    """
+    The ``ensemble.pt`` of a finished ensemble job of another results folder under ``layout.results_root`` (any
+    preset's grid or ablation, :meth:`Layout.other_roots`) with ``job``'s settings hash, fitted to the same data (its
+    record's ``dataset_sha256``), if one is still there. An ensemble's settings are only the model's and the fit's, so
+    an ablation takes its grid's models and ``midi`` takes ``mini``'s where they read the same dataset file.
+    """
+    expected = settings_hash(job, layout.preset)
+    for root in layout.other_roots():
+        other = Layout(root, layout.data_dir, layout.preset)
+        path = os.path.join(other.job_dir(job), "done.json")
+        artifact = other.ensemble_path(job.env_id, job.dataset, job.seed)
+        if not (os.path.exists(path) and os.path.exists(artifact)):
+            continue
+        with open(path) as file:
+            try:
+                result = json.load(file)
+            except json.JSONDecodeError:
+                continue
+        records = result.get("records") or [{}]
+        if result.get("settings_hash") == expected and records[0].get("dataset_sha256") == dataset_sha256:
+            return artifact
     return None
 
 
