@@ -75,7 +75,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout, build_hip3
+from sb3_hip3.benchmark import ABLATIONS, FAMILY_ENV_IDS, Job, Layout, build_hip3
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -348,11 +348,24 @@ def run(
     variant: str,
     steps: list[int],
     episodes: int,
+    ablation: tuple[str, str] | None = None,
 ) -> list[dict[str, Any]]:
+    """
+    One probed online stage.
+
+    :param ablation: ``(ablation, variant)``: the job of that variant of the ablation's results folder instead of the
+        grid's HiP3 (its pool built with the variant's overrides).
+    """
     family, kind = cell.split("-", 1)
     env_id = FAMILY_ENV_IDS[family]
-    layout = Layout(os.path.join(results, preset), data_dir, preset)
-    job = Job("online", "hip3", env_id, kind, seed, task)
+    if ablation is None:
+        layout = Layout(os.path.join(results, preset), data_dir, preset)
+        job = Job("online", "hip3", env_id, kind, seed, task)
+    else:
+        name, variant_name = ablation
+        layout = Layout(os.path.join(results, f"{preset}-ablation-{name}"), data_dir, preset)
+        overrides = tuple(sorted(ABLATIONS[name][variant_name].items()))
+        job = Job("online", "hip3", env_id, kind, seed, task, variant_name, overrides)
     hip3 = build_hip3(job, layout, preset)
     hip3.learn_offline(load_dataset(layout.dataset_path(env_id, kind), env_id=env_id))
     hook = _variant(variant)(hip3)
@@ -393,7 +406,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=[0, 50, 100, 250, 500, 1000])
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--out", default=None, help="folder for switch.csv (appended, resumable) and switch.md")
+    parser.add_argument(
+        "--ablation", nargs=2, default=None, metavar=("NAME", "VARIANT"), help="probe an ablation variant's HiP3 job"
+    )
     args = parser.parse_args()
+    if args.ablation is not None and args.ablation[1] not in ABLATIONS.get(args.ablation[0], {}):
+        parser.error(f"--ablation: no variant {args.ablation[1]!r} of {args.ablation[0]!r}")
     th.set_num_threads(1)
     warnings.filterwarnings("ignore", message="Mean of empty slice")
     warnings.filterwarnings("ignore", message="invalid value encountered")
@@ -404,7 +422,10 @@ def main() -> None:
             for variant in args.variants:
                 if len(table) and ((table.seed == seed) & (table.task == task) & (table.variant == variant)).any():
                     continue
-                rows = run(args.results, args.data_dir, args.preset, args.cell, seed, task, variant, args.steps, args.episodes)
+                rows = run(
+                    args.results, args.data_dir, args.preset, args.cell, seed, task, variant, args.steps, args.episodes,
+                    None if args.ablation is None else tuple(args.ablation),
+                )  # fmt: skip
                 table = pd.concat([table, pd.DataFrame(rows)], ignore_index=True)
                 print(pd.DataFrame(rows).to_string(index=False), flush=True)
                 if csv_path is not None:
