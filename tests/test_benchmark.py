@@ -216,7 +216,7 @@ def test_an_ensemble_fitted_elsewhere_to_the_same_data_is_copied_not_refitted(tm
         fitted = json.load(file)
     (record,) = fitted["records"]
     assert record["dataset_sha256"] == dataset.content_hash()
-    assert 0 < record["holdout_mse"] < float("inf")
+    assert 0 < record["holdout_mse"] < float("inf") and record["fitted_in"] == "smoke"
 
     # An ablation of the same preset and data takes the grid's model: no second fit.
     def no_fit(*args, **kwargs):
@@ -224,7 +224,8 @@ def test_an_ensemble_fitted_elsewhere_to_the_same_data_is_copied_not_refitted(tm
 
     monkeypatch.setattr(runners, "fit_ensemble", no_fit)
     ablation = Layout(str(tmp_path / "smoke-ablation-k"), str(data_dir), "smoke", results_root=str(tmp_path))
-    assert finished_ensemble_twin(job, ablation, record["dataset_sha256"]) == grid.ensemble_path("Hopper-v4", "random", 0)
+    twin = finished_ensemble_twin(job, ablation, record["dataset_sha256"])
+    assert twin == (grid.ensemble_path("Hopper-v4", "random", 0), fitted["records"])
     execute(job, ablation, "smoke")
     with open(os.path.join(ablation.job_dir(job), "done.json")) as file:
         assert json.load(file)["records"] == fitted["records"]

@@ -79,25 +79,28 @@ def run_ensemble_job(job: Job, layout: Layout, preset: str, device: str) -> list
     Fit the world model of ``job``'s dataset and seed, or copy the one another results folder fitted with the same
     settings to the same data (:func:`~sb3_hip3.benchmark.store.finished_ensemble_twin`: a Hopper fit is 10-80 minutes).
 
-    :return: one record: the data's ``dataset_sha256`` and the elites' mean ``holdout_mse``.
+    :return: one record: the data's ``dataset_sha256``, the elites' mean ``holdout_mse`` and ``fitted_in``, the
+        results folder whose job fitted the model (a copy's record is the original's).
     """
     settings = preset_settings(job.env_id, preset)
     dataset = load_dataset(layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id)
     digest = dataset.content_hash()
     path = layout.ensemble_path(job.env_id, job.dataset, job.seed)
-    fitted = finished_ensemble_twin(job, layout, digest)
-    if fitted is not None:
+    twin = finished_ensemble_twin(job, layout, digest)
+    if twin is not None:
+        fitted, records = twin
         print(f"== the same settings and data as {fitted}: that model is copied")
         with atomic_path(path) as tmp:
             shutil.copyfile(fitted, tmp)
-        ensemble = ProbabilisticEnsemble.load(path, device=device)
-    else:
-        ensemble = fit_ensemble(
-            job.env_id, dataset, settings["ensemble_kwargs"], settings["model_fit_kwargs"], seed=job.seed, device=device
-        )
-        ensemble.save(path)
+        # Read back: a truncated or foreign file fails here, by name, not in the jobs that load it.
+        ProbabilisticEnsemble.load(path, device=device)
+        return records
+    ensemble = fit_ensemble(
+        job.env_id, dataset, settings["ensemble_kwargs"], settings["model_fit_kwargs"], seed=job.seed, device=device
+    )
+    ensemble.save(path)
     holdout_mse = float(np.mean(np.asarray(ensemble.holdout_mse)[ensemble.elites.cpu().numpy()]))
-    return [{"dataset_sha256": digest, "holdout_mse": holdout_mse}]
+    return [{"dataset_sha256": digest, "holdout_mse": holdout_mse, "fitted_in": os.path.basename(layout.root)}]
 
 
 def mopo_training_kwargs(

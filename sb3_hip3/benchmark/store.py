@@ -132,12 +132,13 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
     return None
 
 
-def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> str | None:
+def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> tuple[str, list[dict[str, Any]]] | None:
     """
-    The ``ensemble.pt`` of a finished ensemble job of another results folder under ``layout.results_root`` (any
-    preset's grid or ablation, :meth:`Layout.other_roots`) with ``job``'s settings hash, fitted to the same data (its
-    record's ``dataset_sha256``), if one is still there. An ensemble's settings are only the model's and the fit's, so
-    an ablation takes its grid's models and ``midi`` takes ``mini``'s where they read the same dataset file.
+    The ``ensemble.pt`` and the records of a finished ensemble job of another results folder under
+    ``layout.results_root`` (any preset's grid or ablation, :meth:`Layout.other_roots`) with ``job``'s settings hash,
+    fitted to the same data (its record's ``dataset_sha256``), if its model is still there. An ensemble's settings are
+    only the model's and the fit's, so an ablation takes its grid's models and ``midi`` takes ``mini``'s where they
+    read the same dataset file.
     """
     expected = settings_hash(job, layout.preset)
     for root in layout.other_roots():
@@ -153,7 +154,7 @@ def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> str
                 continue
         records = result.get("records") or [{}]
         if result.get("settings_hash") == expected and records[0].get("dataset_sha256") == dataset_sha256:
-            return artifact
+            return artifact, result["records"]
     return None
 
 
