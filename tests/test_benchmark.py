@@ -438,6 +438,37 @@ def test_the_grid_takes_a_finished_variant_of_its_own_settings(tmp_path):
     assert finished_twin(grid_job, Layout(grid.root, None, "smoke")) is None
 
 
+def test_report_only_rewrites_the_report_from_finished_jobs_and_keeps_its_command(tmp_path, capsys):
+    layout = Layout(str(tmp_path / "smoke"), None, "smoke")
+    for seed, score in ((0, 4.0), (1, 6.0)):
+        job = Job("online", "sac", "Hopper-v4", "random", seed, "same")
+        _write_done(layout, job, wall_s=1.0, records=[{"online_steps": 300, "normalized_score": score, "return": 9.0}])
+    # A finished job of other settings stays out of the report.
+    stale = Job("online", "sac", "Hopper-v4", "random", 2, "same")
+    _write_done(layout, stale, wall_s=1.0, records=[{"online_steps": 300, "normalized_score": 90.0, "return": 9.0}])
+    with open(os.path.join(layout.job_dir(stale), "done.json")) as file:
+        done = json.load(file)
+    done["settings_hash"] = "0" * 40
+    with open(os.path.join(layout.job_dir(stale), "done.json"), "w") as file:
+        json.dump(done, file)
+    with open(os.path.join(layout.root, "REPORT.md"), "w") as file:
+        file.write("# old\n\nCommand: `python -m sb3_hip3.benchmark --preset smoke --only hopper-random`\n")
+
+    assert main(["--preset", "smoke", "--out", str(tmp_path), "--report-only"]) == 0
+    report = open(os.path.join(layout.root, "REPORT.md")).read()
+    assert "Command: `python -m sb3_hip3.benchmark --preset smoke --only hopper-random`" in report
+    assert "5.0 ± 1.4 (n=2)" in report and "90.0" not in report
+    assert set(pd.read_csv(os.path.join(layout.root, "runs.csv"))["seed"]) == {0, 1}
+    # Nothing ran: no artifacts, no new job folder.
+    assert not os.path.exists(os.path.join(layout.root, "artifacts"))
+    assert sorted(os.listdir(os.path.join(layout.root, "jobs"))) == sorted(
+        Job("online", "sac", "Hopper-v4", "random", s, "same").name for s in (0, 1, 2)
+    )
+    assert "5.0" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--preset", "smoke", "--out", str(tmp_path / "empty"), "--report-only"])
+
+
 def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     rows = []
     for method, seed, scores in (("hip3", 0, [0, 10, 20, 30]), ("hip3", 1, [0, 20, 30, 40]), ("sac", 0, [0, 5, 5, 50])):

@@ -3,11 +3,13 @@
 """
 
 import argparse
+import os
 import sys
 
 from sb3_hip3.benchmark.protocol import ABLATIONS, DEFAULT_METHODS, FAMILY_ENV_IDS, METHODS, TASKS, TRACKED_CELLS
-from sb3_hip3.benchmark.report import summary_table
+from sb3_hip3.benchmark.report import rewrite_report, summary_table
 from sb3_hip3.benchmark.schedule import run_benchmark
+from sb3_hip3.benchmark.store import Layout
 from sb3_hip3.data import DATASET_KINDS
 from sb3_hip3.hyperparameters import PRESETS
 
@@ -35,7 +37,19 @@ def main(argv: list[str] | None = None) -> int:
         help="run the jobs as Ray tasks: 'local' starts Ray here with --jobs CPUs, an address (or 'auto') joins a cluster",
     )
     parser.add_argument("--gpus-per-job", type=float, default=0.25, help="with --ray and a CUDA --device: GPU share per job")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run no job: write the results folder's REPORT.md and tables again from its finished jobs",
+    )
     args = parser.parse_args(argv)
+    if args.report_only:
+        root = os.path.join(args.out, args.preset if args.ablation is None else f"{args.preset}-ablation-{args.ablation}")
+        if not os.path.isdir(os.path.join(root, "jobs")):
+            parser.error(f"--report-only: {root} holds no jobs")
+        runs = rewrite_report(Layout(root, args.data_dir, args.preset), args.preset, args.ablation)
+        print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
+        return 0
     cells = list(TRACKED_CELLS)
     if args.only:
         cells = []

@@ -286,6 +286,25 @@ def write_report(
     write_text_atomically(os.path.join(layout.root, "REPORT.md"), "\n".join(lines) + "\n")
 
 
+def rewrite_report(layout: Layout, preset: str, ablation: str | None, command: str | None = None) -> pd.DataFrame:
+    """
+    Write ``runs.csv``, ``pools.csv``, ``switch.csv``, ``REPORT.md`` and the curves again from the finished jobs alone
+    (no job runs): after results were copied in from another clone, or the findings were edited.
+
+    :param command: the command line to quote; default: the one the existing ``REPORT.md`` quotes (the command that
+        ran the jobs, which a rewrite does not change).
+    :return: the runs table.
+    """
+    path = os.path.join(layout.root, "REPORT.md")
+    if command is None and os.path.exists(path):
+        with open(path) as file:
+            quoted = [line for line in file if line.startswith("Command: `")]
+        command = quoted[0].strip().removeprefix("Command: `").removesuffix("`") if quoted else None
+    runs = collect_runs(layout)
+    write_report(layout, runs, preset, ablation, command, pools=collect_pools(layout), switch=collect_switch(layout))
+    return runs
+
+
 def _plot_curves(layout: Layout, runs: pd.DataFrame) -> None:
     from sb3_hip3.plots import plot_learning_curves
 
