@@ -24,7 +24,7 @@ import pandas as pd
 from bench_critic_ascent import write_table
 from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
 
-from sb3_hip3.benchmark import ABLATIONS
+from sb3_hip3.benchmark import ABLATIONS, results_folder
 
 
 def critic_objectives(offline_dir: str) -> pd.DataFrame:
@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--ablation", choices=sorted(ABLATIONS), help="read this ablation's variants")
     parser.add_argument("--variant", nargs="+", default=[""], help="with --ablation: the variants to read")
     args = parser.parse_args()
-    root = args.preset if args.ablation is None else f"{args.preset}-ablation-{args.ablation}"
+    root = os.path.basename(results_folder(args.results, args.preset, args.ablation))
     cell = parse_cell(args, root)
     pools = pd.read_csv(os.path.join(cell.layout.root, "pools.csv"))
     lines = markdown_head(f"What the reference vectors steer ({root}, {args.cell})", __doc__)

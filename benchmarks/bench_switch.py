@@ -75,7 +75,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
-from sb3_hip3.benchmark import ABLATIONS, FAMILY_ENV_IDS, Job, Layout, build_hip3
+from sb3_hip3.benchmark import ABLATIONS, FAMILY_ENV_IDS, Job, Layout, build_hip3, results_folder
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.io import atomic_path
 from sb3_hip3.common.scores import normalized_score
@@ -363,7 +363,7 @@ def run(
         job = Job("online", "hip3", env_id, kind, seed, task)
     else:
         name, variant_name = ablation
-        layout = Layout(os.path.join(results, f"{preset}-ablation-{name}"), data_dir, preset)
+        layout = Layout(results_folder(results, preset, name), data_dir, preset)
         overrides = tuple(sorted(ABLATIONS[name][variant_name].items()))
         job = Job("online", "hip3", env_id, kind, seed, task, variant_name, overrides)
     hip3 = build_hip3(job, layout, preset)

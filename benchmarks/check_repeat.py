@@ -26,9 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_hip3.benchmark import FAMILY_ENV_IDS
 from sb3_hip3.common.io import write_text_atomically
-
-CELL_ENVS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 
 
 def digest(*arrays: Any) -> str:
@@ -125,7 +124,7 @@ def main() -> None:
     processes, paths = [], []
     for run in range(args.runs):
         job_args = {
-            "method": args.method, "env_id": CELL_ENVS[family], "dataset": dataset, "seed": args.seed,
+            "method": args.method, "env_id": FAMILY_ENV_IDS[family], "dataset": dataset, "seed": args.seed,
             "task": args.task, "preset": args.preset, "data_dir": os.path.abspath(args.data_dir),
             "root": os.path.join(work, f"run{run}", args.preset), "trace": os.path.join(work, f"trace{run}.jsonl"),
         }  # fmt: skip

@@ -9,7 +9,7 @@ import sys
 from sb3_hip3.benchmark.protocol import ABLATIONS, DEFAULT_METHODS, FAMILY_ENV_IDS, METHODS, TASKS, TRACKED_CELLS
 from sb3_hip3.benchmark.report import rewrite_report, summary_table
 from sb3_hip3.benchmark.schedule import run_benchmark
-from sb3_hip3.benchmark.store import Layout
+from sb3_hip3.benchmark.store import Layout, results_folder
 from sb3_hip3.data import DATASET_KINDS
 from sb3_hip3.hyperparameters import PRESETS
 
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     if args.report_only:
-        root = os.path.join(args.out, args.preset if args.ablation is None else f"{args.preset}-ablation-{args.ablation}")
+        root = results_folder(args.out, args.preset, args.ablation)
         if not os.path.isdir(os.path.join(root, "jobs")):
             parser.error(f"--report-only: {root} holds no jobs")
         runs = rewrite_report(Layout(root, args.data_dir, args.preset), args.preset, args.ablation)

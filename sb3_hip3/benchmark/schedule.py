@@ -28,7 +28,7 @@ from sb3_hip3.benchmark.protocol import (
 from sb3_hip3.benchmark.report import collect_pools, collect_runs, collect_switch, write_report
 from sb3_hip3.benchmark.runners import execute
 from sb3_hip3.benchmark.settings import preset_settings
-from sb3_hip3.benchmark.store import Layout, finished_twin, has_current_result, is_done
+from sb3_hip3.benchmark.store import Layout, finished_twin, has_current_result, is_done, results_folder
 from sb3_hip3.common.parallel import process_executor, ray_executor
 from sb3_hip3.peers import ensure_d3rlpy_venv
 from sb3_hip3.recipes import make_pool_builder
@@ -226,8 +226,7 @@ def run_benchmark(
     if ray_address is not None:
         # Ray workers do not share this process's working folder.
         out_dir, data_dir = os.path.abspath(out_dir), None if data_dir is None else os.path.abspath(data_dir)
-    root = os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
-    layout = Layout(root, data_dir, preset, results_root=out_dir)
+    layout = Layout(results_folder(out_dir, preset, ablation), data_dir, preset, results_root=out_dir)
     # What a job reads from outside the results folder: the ready datasets (those the benchmark makes land inside it)
     # and the d3rlpy peers' venv.
     inputs = {path for path in (layout.dataset_path(*cell) for cell in cells) if os.path.exists(path)}

@@ -17,6 +17,11 @@ from sb3_hip3.common.io import write_text_atomically
 from sb3_hip3.data import DATASET_KINDS
 
 
+def results_folder(out_dir: str, preset: str, ablation: str | None = None) -> str:
+    """The results folder of ``preset``'s grid (``<out>/<preset>``) or of one of its ablations (``<preset>-ablation-<a>``)."""
+    return os.path.join(out_dir, preset if ablation is None else f"{preset}-ablation-{ablation}")
+
+
 @dataclass
 class Layout:
     """Where a benchmark of preset ``preset`` keeps its files, all under ``root`` (``<out>/<preset>``)."""
@@ -33,8 +38,8 @@ class Layout:
         """The other results folders of this preset under ``results_root``, each with its ablation (None: the grid)."""
         if self.results_root is None:
             return []
-        roots: list[tuple[str, str | None]] = [(os.path.join(self.results_root, self.preset), None)]
-        roots += [(os.path.join(self.results_root, f"{self.preset}-ablation-{name}"), name) for name in ABLATIONS]
+        ablations: list[str | None] = [None, *ABLATIONS]
+        roots = [(results_folder(self.results_root, self.preset, ablation), ablation) for ablation in ablations]
         here = os.path.abspath(self.root)
         return [(root, ablation) for root, ablation in roots if os.path.abspath(root) != here and os.path.isdir(root)]
 
