@@ -69,8 +69,10 @@ paper: &paper
   # Not a setting of the paper, how it is computed: 'process' trains each reference vector alone, 'batched' all of
   # them in one process as one batched network (sb3_hip3.mosaic.lockstep; benchmarks/results/pool.md).
   pool_trainer: 'process'
-  # Not in the paper: 'data' starts each vector's critics at the data's mean returns instead of 0 (SB3's); open
-  # (#11): measured offline on mini HalfCheetah random (benchmarks/results/critic_start.md), its ablation to run.
+  # Not in the paper: 'data' starts each vector's critics at the data's mean returns instead of 0 (SB3's, Alg. 2).
+  # Measured (benchmarks/results/mini-ablation-critic_start, 3 seeds x 2 tasks per cell): better on HalfCheetah
+  # random, where only from the data do the vectors steer; worse on Hopper random and medium-replay; each within the
+  # seeds' spread. Every preset keeps Alg. 2's start.
   critic_init: 'zero'
   # MBPO's model (Table 2): 7 members, 5 elites, 4 x 200 swish units.
   ensemble_kwargs: "dict(n_models=7, n_elites=5, hidden_sizes=(200, 200, 200, 200))"
