@@ -60,6 +60,10 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         }
         for method in ("online", "pareto", "model", "fqe")
     },
+    # Alg. 1 line 15's rollouts cut at topk_horizon real steps: the paper block's 100, or mini's 500 (on Hopper a cut
+    # at 100 ranks a policy that moves and then falls above one that stays up). On HalfCheetah, which never ends an
+    # episode early, the one-stage selection then spends 5,000 of mini's 10,000 real steps.
+    "horizon": {f"horizon={h}": {"topk_horizon": h} for h in (100, 500)},
     # Where each reference vector's critics start: at 0 (SB3's initialization, Alg. 2) or at the data's mean returns.
     "critic_start": {"critics from 0": {"critic_init": "zero"}, "critics from the data": {"critic_init": "data"}},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
