@@ -6,6 +6,7 @@ import shutil
 
 import pandas as pd
 import pytest
+import torch as th
 
 from sb3_hip3.benchmark import (
     ABLATIONS,
@@ -216,6 +217,8 @@ def test_an_ensemble_fitted_elsewhere_to_the_same_data_is_copied_not_refitted(tm
         fitted = json.load(file)
     (record,) = fitted["records"]
     assert record["dataset_sha256"] == dataset.content_hash()
+    # Where it was computed: a rebuild on other CPU kernels need not repeat it to the bit.
+    assert fitted["machine"] == runners.machine_record() and fitted["machine"]["torch"] == th.__version__
     assert 0 < record["holdout_mse"] < float("inf") and record["fitted_in"] == "smoke"
 
     # An ablation of the same preset and data takes the grid's model: no second fit.
@@ -384,6 +387,7 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
                 "job": dataclasses.asdict(twin),
                 "settings_hash": settings_hash(twin, "smoke"),
                 "wall_s": 9.0,
+                "machine": {"cpu": "the twin's", "cpu_capability": "AVX2"},
                 "records": [record],
             },
             file,
@@ -392,7 +396,8 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     assert execute(copy, layout, "smoke") == copy.name and is_done(copy, layout)
     done = json.load(open(os.path.join(layout.job_dir(copy), "done.json")))
     assert done["records"] == [record] and done["same_as"] == twin.name and done["job"]["dataset"] == "medium-replay"
-    assert done["wall_s"] == 0.0
+    # The copy computed nothing: its time and its machine stay the twin's.
+    assert done["wall_s"] == 0.0 and done["machine"] == {"cpu": "the twin's", "cpu_capability": "AVX2"}
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
 
 

@@ -6,6 +6,7 @@ What each job does: make a dataset, fit an ensemble, run a method's offline stag
 import contextlib
 import json
 import os
+import platform
 import shutil
 import time
 import traceback
@@ -13,9 +14,11 @@ from dataclasses import asdict
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch as th
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import get_device
 
 from sb3_hip3.baselines import MOPO, MOPO_CONFIGS
 from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
@@ -214,9 +217,35 @@ def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[d
     )
 
 
+def machine_record(device: str = "cpu") -> dict[str, str]:
+    """
+    What a result's bits depend on besides the code and its settings: the processor (whose vector instructions choose
+    torch's CPU kernels, and so the rounding of every matmul), the accelerator, and the numerical libraries. The same
+    job repeats to the bit on one machine; rebuilt on a machine of other kernels it need not (HalfCheetah random's
+    pools, `benchmarks/results/mini-ablation-critic_start/FINDINGS.md`).
+    """
+    cpu = platform.processor() or platform.machine()
+    if os.path.exists("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as file:
+            cpu = next((line.split(":", 1)[1].strip() for line in file if line.startswith("model name")), cpu)
+    resolved = get_device(device)
+    return {
+        "cpu": cpu,
+        "cpu_capability": th.backends.cpu.get_cpu_capability(),
+        "device": th.cuda.get_device_name(resolved) if resolved.type == "cuda" else resolved.type,
+        "torch": th.__version__,
+        "numpy": np.__version__,
+        "mujoco": mujoco.__version__,
+        "python": platform.python_version(),
+    }
+
+
 def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_jobs: int = 1) -> str:
     """
     Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name.
+
+    Its ``done.json`` records the machine that computed it (:func:`machine_record`); a job that copies a finished
+    twin keeps the twin's time and machine.
 
     :param pool_jobs: processes (of one torch thread each) for the reference vectors of a HiP3 or LS-pool offline job.
     """
@@ -255,6 +284,7 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
         "job": asdict(job),
         "settings_hash": expected_hash,
         "wall_s": time.perf_counter() - start,
+        "machine": machine_record(device),
         "records": records or [],
     }
     write_json(os.path.join(job_dir, "done.json"), result)
