@@ -219,10 +219,11 @@ def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[d
 
 def machine_record(device: str = "cpu") -> dict[str, str]:
     """
-    What a result's bits depend on besides the code and its settings: the processor (whose vector instructions choose
-    torch's CPU kernels, and so the rounding of every matmul), the accelerator, and the numerical libraries. The same
-    job repeats to the bit on one machine; rebuilt on a machine of other kernels it need not (HalfCheetah random's
-    pools, `benchmarks/results/mini-ablation-critic_start/FINDINGS.md`).
+    What a result's bits may depend on besides the code and its settings: the processor (its vector instructions
+    choose torch's CPU kernels), the accelerator, and the numerical libraries. A job repeats to the bit on one
+    machine; rebuilt on another it need not (HalfCheetah random's pools,
+    ``benchmarks/results/mini-ablation-critic_start/FINDINGS.md``). A copied ensemble's record names the results
+    folder of its fit (``fitted_in``), whose ``done.json`` holds the fit's machine.
     """
     cpu = platform.processor() or platform.machine()
     if os.path.exists("/proc/cpuinfo"):
