@@ -224,6 +224,10 @@ mini:
     # than the 10,000 of the budget; and what it corrects, a cut rollout rating a policy that falls later, cannot
     # happen where no episode ends early. One stage: 5,000 steps.
     topk_finalists: 0
+    # For the same reason the paper block's cut: at 50-100 steps the selection picks the policy 500 picks in every
+    # seed and task (benchmarks/results/topk-halfcheetah), for 1,000 real steps instead of 5,000, and the copies get
+    # the 4,000 (mini-ablation-horizon, random, 3 seeds: novel 3.0 +- 3.9 vs -0.4 +- 1.8, same 4.1 +- 1.0 vs 1.7 +- 2.9).
+    topk_horizon: 100
 
 # Seconds: tests. Offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps.
 smoke:
