@@ -534,3 +534,23 @@ def test_an_ablations_pools_are_reported_per_variant(tmp_path):
     summary = pool_summary(collect_pools(layout)).set_index("method")
     # Two pools of two policies each, not one pool of four.
     assert summary.loc["hip3[ascent=mgda]", "real return max"] == 30.0 and summary.loc["hip3[ascent=unit]", "policies"] == 2
+
+
+def test_an_ablation_of_the_dyna_engine_runs_for_the_model_based_baselines_too(tmp_path):
+    layout = Layout(str(tmp_path / "mini-ablation-rollouts"), None, "mini", results_root=str(tmp_path))
+    online = plan("mini", CELL, ("same",), (0,), ("hip3", "sac", "mbpo"), "rollouts", layout)[-1]
+    variants = list(ABLATIONS["rollouts"])
+    assert [(job.method, job.variant) for job in online] == [(m, v) for m in ("hip3", "mbpo") for v in variants]
+    # Another ablation is HiP3's alone, whatever the methods asked.
+    assert {job.method for job in plan("mini", CELL, ("same",), (0,), ("hip3", "mbpo"), "k", layout)[-1]} == {"hip3"}
+    mbpo = [job for job in online if job.method == "mbpo"]
+    # MBPO reads the key: each variant is another run ...
+    assert len({settings_hash(job, "mini") for job in mbpo}) == len(variants)
+    # ... and the variant at mini's own value is the grid's MBPO run, copied rather than run again.
+    grid = Layout(str(tmp_path / "mini"), None, "mini", results_root=str(tmp_path))
+    grid_job = dataclasses.replace(mbpo[0], variant="", overrides=())
+    key = "online_rollout_batch_size"
+    assert preset_settings("Hopper-v4", "mini")[key] == dict(mbpo[0].overrides)[key]
+    _write_result(grid, grid_job, settings_hash(grid_job, "mini"), {"online_steps": 10_000, "normalized_score": 3.0})
+    assert finished_twin(mbpo[0], layout) == (grid_job, grid.job_dir(grid_job))
+    assert finished_twin(mbpo[2], layout) is None

@@ -26,7 +26,7 @@ TASKS = ("same", "novel")
 FAMILY_ENV_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 #: Methods that start online from an offline policy, whose first online steps ``switch.csv`` follows.
 SWITCH_METHODS = ("hip3", "mopo_mbpo")
-#: HiP3 variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 overrides.
+#: Variants per ablation (paper Fig. 4, 5, 11, Tables 9, 10 and psi): name suffix -> HiP3 preset overrides.
 ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # The preset's bandit_kwargs are LinUCB's (omega, its learning rate); the other bandits run with their defaults.
     "bandit": {
@@ -111,7 +111,14 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
         "snapshot=averaged 0.01": {"snapshot_averaging": 0.01},
         "snapshot=averaged 0.002": {"snapshot_averaging": 0.002},
     },
+    # The Dyna engine's model rollouts per refit (every model_train_freq = 1,000 real steps in mini and midi): mini's
+    # 5,000 and midi's 10,000 (5 and 10 per real step), or the paper block's 100 per step (50,000 every 500). Not a
+    # quantity of run length: it sets how often each model transition is reused by the 5 updates per step.
+    "rollouts": {f"rollouts={n}": {"online_rollout_batch_size": n} for n in (5_000, 10_000, 100_000)},
 }
+#: The methods besides HiP3 an ablation runs for (those of ``--methods`` named here), where its keys are theirs too:
+#: the Dyna engine's settings are MBPO's and MOPO + MBPO's as well. Every other ablation runs HiP3 alone.
+ABLATION_METHODS: dict[str, tuple[str, ...]] = {"rollouts": ("hip3", "mbpo", "mopo_mbpo")}
 
 
 @dataclass(frozen=True)

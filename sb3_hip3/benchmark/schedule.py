@@ -16,6 +16,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from sb3_hip3.benchmark.protocol import (
+    ABLATION_METHODS,
     ABLATIONS,
     DATASET_FREE_METHODS,
     DEFAULT_METHODS,
@@ -48,12 +49,15 @@ def plan(
     The jobs in dependency stages: datasets, ensembles, offline stages, online runs, and last the copies (the jobs of
     :data:`DATASET_FREE_METHODS` whose twin in an earlier cell runs in the online stage). Each stage is parallel.
 
+    :param methods: the methods to run; with an ``ablation``, those of them it applies to
+        (:data:`~sb3_hip3.benchmark.protocol.ABLATION_METHODS`, HiP3 alone for most), each in every variant.
     :param variant_names: the ablation's variants to run (default: all of them).
     """
     variants: list[tuple[str, str, dict[str, Any]]] = [(method, "", {}) for method in methods]
     if ablation is not None:
         chosen = ablation_variants(ablation, variant_names)
-        variants = [("hip3", name, overrides) for name, overrides in chosen.items()]
+        ablated = [method for method in methods if method in ABLATION_METHODS.get(ablation, ("hip3",))] or ["hip3"]
+        variants = [(method, name, overrides) for method in ablated for name, overrides in chosen.items()]
     datasets, ensembles, offline, online, copies = [], [], [], [], []
     computed: set[tuple[Any, ...]] = set()
     needs_data = any(method not in DATASET_FREE_METHODS for method, _, _ in variants)

@@ -113,9 +113,9 @@ def write_json(path: str, content: Any) -> None:
 def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
     """
     A finished online job that computed what ``job`` would, and where its folder is, if any: for a
-    :data:`DATASET_FREE_METHODS` method the same job of another dataset; for HiP3 the job of the grid or of an
-    ablation variant of :meth:`Layout.sibling_roots` whose settings are ``job``'s (measured: the mini K ablation's
-    ``K=3`` reproduced the grid's HiP3 runs bit for bit).
+    :data:`DATASET_FREE_METHODS` method the same job of another dataset; then the job of the grid or of an ablation
+    variant of :meth:`Layout.sibling_roots` whose settings are ``job``'s (measured: the mini K ablation's ``K=3``
+    reproduced the grid's HiP3 runs bit for bit).
     """
     if job.kind != "online":
         return None
@@ -124,8 +124,6 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
         twin = next((twin for twin in twins if is_done(twin, layout)), None)
         if twin is not None:
             return twin, layout.job_dir(twin)
-    if job.method != "hip3":
-        return None
     computes = _without_identity(job_settings(job, layout.preset))
     for root, ablation in layout.sibling_roots():
         sibling = Layout(root, layout.data_dir, layout.preset)
