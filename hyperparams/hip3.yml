@@ -222,12 +222,11 @@ mini:
   HalfCheetah-v4:
     # HalfCheetah never terminates: the second stage would take 10 x 500 + 3 x 2 x 1000 = 11,000 real steps, more
     # than the 10,000 of the budget; and what it corrects, a cut rollout rating a policy that falls later, cannot
-    # happen where no episode ends early. One stage: 5,000 steps.
+    # happen where no episode ends early. One stage: 5,000 steps. The cut stays at 500: on medium-replay's pools,
+    # whose policies run, 100 steps rank the whole episodes at spearman 0.18-0.25 and pick a top policy worth -168 /
+    # 269 against 500's 156 / 372 (novel / same; benchmarks/results/topk-halfcheetah). On random's pools, where none
+    # runs, 100 picks what 500 picks and leaves the copies 4,000 more steps (mini-ablation-horizon).
     topk_finalists: 0
-    # For the same reason the paper block's cut: at 50-100 steps the selection picks the policy 500 picks in every
-    # seed and task (benchmarks/results/topk-halfcheetah), for 1,000 real steps instead of 5,000, and the copies get
-    # the 4,000 (mini-ablation-horizon, random, 3 seeds: novel 3.0 +- 3.9 vs -0.4 +- 1.8, same 4.1 +- 1.0 vs 1.7 +- 2.9).
-    topk_horizon: 100
 
 # Seconds: tests. Offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps.
 smoke:

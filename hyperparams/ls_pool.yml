@@ -139,7 +139,6 @@ mini:
   offline_ent_coef_learning_rate: 0.015  # hip3.yml's (its SACs keep SAC's rate)
   HalfCheetah-v4:
     topk_finalists: 0             # as hip3.yml's: the second stage does not fit mini's budget there
-    topk_horizon: 100             # as hip3.yml's (benchmarks/results/topk-halfcheetah, mini-ablation-horizon)
 
 # hip3.yml's smoke: offline 2 x (2 + 2 x 1) x 25 = 200 model steps and 4 policies; online 300 real steps. Two penalties
 # for hip3.yml's two reference vectors, the extremes as theirs are.
