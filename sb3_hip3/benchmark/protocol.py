@@ -116,8 +116,9 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # quantity of run length: it sets how often each model transition is reused by the 5 updates per step.
     "rollouts": {f"rollouts={n}": {"online_rollout_batch_size": n} for n in (5_000, 10_000, 100_000)},
 }
-#: The methods besides HiP3 an ablation runs for (those of ``--methods`` named here), where its keys are theirs too:
-#: the Dyna engine's settings are MBPO's and MOPO + MBPO's as well. Every other ablation runs HiP3 alone.
+#: The methods an ablation runs for (those of ``--methods`` named here; HiP3 where none is), for ablations whose keys
+#: other methods read too: the Dyna engine's settings are MBPO's and MOPO + MBPO's as well. Every other ablation runs
+#: HiP3 alone.
 ABLATION_METHODS: dict[str, tuple[str, ...]] = {"rollouts": ("hip3", "mbpo", "mopo_mbpo")}
 
 
