@@ -22,12 +22,14 @@ from sb3_hip3.benchmark import (
     execute,
     finished_ensemble_twin,
     finished_twin,
+    has_current_result,
     hip3_standing,
     is_done,
     jobs_to_run,
     main,
     method_settings,
     plan,
+    pool_digest,
     pool_summary,
     prerequisites,
     preset_settings,
@@ -68,6 +70,12 @@ def test_smoke_benchmark_shares_artifacts_and_resumes(tmp_path):
     assert len(glob.glob(os.path.join(root, "jobs", "offline-*"))) == 2
     report = open(os.path.join(root, "REPORT.md")).read()
     assert "| Hopper-v4 | random | same |" in report and "**" in report and "online env steps" in report
+    # Each HiP3 run names the pool it ran on; SAC reads none.
+    jobs = os.path.join(root, "jobs")
+    hip3_run = json.load(open(os.path.join(jobs, "online-hip3-hopper-random-same-seed0", "done.json")))
+    online = Job("online", "hip3", "Hopper-v4", "random", 0, "same")
+    assert hip3_run["pool_digest"] == pool_digest(online, Layout(root, None, "smoke")) is not None
+    assert "pool_digest" not in json.load(open(os.path.join(jobs, "online-sac-hopper-random-same-seed0", "done.json")))
     assert "## Where hip3 wins and where it loses" in report and "hip3 has the best mean in" in report
     assert sorted(os.listdir(os.path.join(root, "curves"))) == ["hopper-random-novel.png", "hopper-random-same.png"]
     # pools.csv: one row per policy of the one HiP3 pool, its front marked as the non-dominated (J_r, J_u).
@@ -554,3 +562,40 @@ def test_an_ablation_of_the_dyna_engine_runs_for_the_model_based_baselines_too(t
     _write_result(grid, grid_job, settings_hash(grid_job, "mini"), {"online_steps": 10_000, "normalized_score": 3.0})
     assert finished_twin(mbpo[0], layout) == (grid_job, grid.job_dir(grid_job))
     assert finished_twin(mbpo[2], layout) is None
+
+
+def _write_run_on_pool(layout, job, digest):
+    _write_result(layout, job, settings_hash(job, layout.preset), {"online_steps": 300, "normalized_score": 1.0})
+    path = os.path.join(layout.job_dir(job), "done.json")
+    with open(path) as file:
+        result = json.load(file)
+    with open(path, "w") as file:
+        json.dump({**result, "pool_digest": digest}, file)
+
+
+def test_an_online_result_belongs_to_the_pool_it_ran_on(tmp_path):
+    grid = Layout(str(tmp_path / "smoke"), None, "smoke", results_root=str(tmp_path))
+    online = plan("smoke", CELL, ("same",), (0,), ("hip3",), None, grid)[-1][0]
+    offline = Job("offline", "hip3", "Hopper-v4", "random", 0)
+    # No offline result here: nothing to hold a run against.
+    assert pool_digest(online, grid) is None
+    _write_result(grid, offline, settings_hash(offline, "smoke"), {"policy": "ref0-plus-0", "real_return": 10.0})
+    first = pool_digest(online, grid)
+    _write_run_on_pool(grid, online, first)
+    assert has_current_result(online, grid)
+    # The pool rebuilt with the same settings into another pool (another machine): the run is not of it any more.
+    _write_result(grid, offline, settings_hash(offline, "smoke"), {"policy": "ref0-plus-0", "real_return": 12.0})
+    second = pool_digest(online, grid)
+    assert second != first and not has_current_result(online, grid)
+    # A result that names no pool (made before runs recorded theirs) stays current.
+    _write_result(grid, online, settings_hash(online, "smoke"), {"online_steps": 300, "normalized_score": 1.0})
+    assert has_current_result(online, grid)
+    # An ablation's run of the grid's settings is the grid's only where it ran on the grid's pool.
+    os.remove(os.path.join(grid.job_dir(online), "done.json"))
+    bandits = Layout(str(tmp_path / "smoke-ablation-bandit"), None, "smoke", results_root=str(tmp_path))
+    name, overrides = next(iter(ABLATIONS["bandit"].items()))
+    linucb = dataclasses.replace(online, variant=name, overrides=tuple(sorted(overrides.items())))
+    _write_run_on_pool(bandits, linucb, first)
+    assert finished_twin(online, grid) is None
+    _write_run_on_pool(bandits, linucb, second)
+    assert finished_twin(online, grid) == (linucb, bandits.job_dir(linucb))

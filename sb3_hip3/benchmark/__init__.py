@@ -83,6 +83,7 @@ from sb3_hip3.benchmark.store import (
     finished_twin,
     has_current_result,
     is_done,
+    pool_digest,
     results_folder,
 )
 
@@ -93,7 +94,7 @@ __all__ = [
     "Layout", "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs",
     "collect_switch", "default_variant", "execute", "finished_ensemble_twin", "finished_results", "finished_twin",
     "has_current_result", "hip3_standing", "is_done", "job_settings", "jobs_to_run", "main", "method_settings",
-    "offline_updates", "plan", "pool_summary", "prerequisites", "preset_settings", "results_folder",
+    "offline_updates", "plan", "pool_digest", "pool_summary", "prerequisites", "preset_settings", "results_folder",
     "rewrite_report", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table",
     "switch_summary", "write_report",
 ]  # fmt: skip

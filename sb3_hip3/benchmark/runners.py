@@ -25,7 +25,7 @@ from sb3_hip3.baselines.mbpo import MBPO_ROLLOUT_SCHEDULES
 from sb3_hip3.baselines.mopo import MOPO_UNCERTAINTY
 from sb3_hip3.benchmark.protocol import PEER_METHODS, Job
 from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset_settings, settings_hash
-from sb3_hip3.benchmark.store import Layout, finished_ensemble_twin, finished_twin, write_json
+from sb3_hip3.benchmark.store import Layout, finished_ensemble_twin, finished_twin, pool_digest, write_json
 from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import atomic_path, save_atomically
@@ -269,6 +269,8 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
         result.update(job=asdict(job), settings_hash=expected_hash, same_as=source, wall_s=0.0)
         write_json(os.path.join(job_dir, "done.json"), result)
         return job.name
+    # The pool it reads, as its offline result names it before the run (a copy above keeps its twin's).
+    pool = pool_digest(job, layout)
     start = time.perf_counter()
     with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
@@ -286,6 +288,7 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
         "settings_hash": expected_hash,
         "wall_s": time.perf_counter() - start,
         "machine": machine_record(device),
+        **({} if pool is None else {"pool_digest": pool}),
         "records": records or [],
     }
     write_json(os.path.join(job_dir, "done.json"), result)

@@ -4,6 +4,8 @@ per job (the records and the settings hash), shared artifacts per (dataset, seed
 other results folders.
 """
 
+import glob
+import hashlib
 import json
 import os
 from collections.abc import Iterator
@@ -74,17 +76,61 @@ class Layout:
         return os.path.join(self.root, "jobs", job.name)
 
 
-def has_current_result(job: Job, layout: Layout) -> bool:
-    """Whether the job left ``done.json`` with the settings hash it would run with now: its records are reportable."""
-    path = os.path.join(layout.job_dir(job), "done.json")
+#: Methods whose online jobs read a pool their offline job built, and whose offline records (the pool table) name it.
+POOL_METHODS = ("hip3", "ls_pool")
+
+
+def _read_done(path: str) -> dict[str, Any] | None:
+    """A ``done.json``'s content, or None where it is missing or unreadable."""
     if not os.path.exists(path):
-        return False
+        return None
     with open(path) as file:
         try:
-            recorded = json.load(file).get("settings_hash")
+            return json.load(file)
         except json.JSONDecodeError:
-            return False
-    return recorded == settings_hash(job, layout.preset)
+            return None
+
+
+def pool_digest(job: Job, layout: Layout) -> str | None:
+    """
+    SHA-1 of the records of the current offline job here whose pool the online ``job`` reads (the folder
+    :meth:`Layout.offline_dir` names), or None: not a :data:`POOL_METHODS` online job, or no such result here.
+
+    An online result depends on its pool as well as on its settings, and a pool rebuilt with the same settings on
+    another machine can be another pool (mini HalfCheetah random, session 26): each online ``done.json`` records the
+    digest of the pool it ran on (``pool_digest``), a copy keeps its twin's.
+    """
+    if job.kind != "online" or job.method not in POOL_METHODS:
+        return None
+    pool_dir = layout.offline_dir(job)
+    for path in sorted(glob.glob(os.path.join(layout.root, "jobs", f"offline-{job.method}-*", "done.json"))):
+        result = _read_done(path)
+        if result is None or "job" not in result:
+            continue
+        recorded = result["job"]
+        offline = Job(**{**recorded, "overrides": tuple(tuple(pair) for pair in recorded.get("overrides", ()))})
+        if (offline.env_id, offline.dataset, offline.seed) != (job.env_id, job.dataset, job.seed):
+            continue
+        if layout.offline_dir(offline) == pool_dir and result.get("settings_hash") == settings_hash(offline, layout.preset):
+            return hashlib.sha1(json.dumps(result.get("records", []), sort_keys=True).encode()).hexdigest()
+    return None
+
+
+def _same_pool(recorded: dict[str, Any], current: str | None) -> bool:
+    """Whether a result made on the pool of digest ``recorded["pool_digest"]`` read the pool of digest ``current``."""
+    made_on = recorded.get("pool_digest")
+    return made_on is None or current is None or made_on == current
+
+
+def has_current_result(job: Job, layout: Layout) -> bool:
+    """
+    Whether the job left ``done.json`` with the settings hash it would run with now and, for an online job that
+    recorded its pool's digest, on the pool its offline result here now names: its records are reportable.
+    """
+    result = _read_done(os.path.join(layout.job_dir(job), "done.json"))
+    if result is None or result.get("settings_hash") != settings_hash(job, layout.preset):
+        return False
+    return _same_pool(result, pool_digest(job, layout))
 
 
 def is_done(job: Job, layout: Layout) -> bool:
@@ -115,7 +161,8 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
     A finished online job that computed what ``job`` would, and where its folder is, if any: for a
     :data:`DATASET_FREE_METHODS` method the same job of another dataset; then the job of the grid or of an ablation
     variant of :meth:`Layout.sibling_roots` whose settings are ``job``'s (measured: the mini K ablation's ``K=3``
-    reproduced the grid's HiP3 runs bit for bit).
+    reproduced the grid's HiP3 runs bit for bit) and which ran on the pool this folder's offline result names, where
+    both are known (:func:`pool_digest`).
     """
     if job.kind != "online":
         return None
@@ -125,12 +172,16 @@ def finished_twin(job: Job, layout: Layout) -> tuple[Job, str] | None:
         if twin is not None:
             return twin, layout.job_dir(twin)
     computes = _without_identity(job_settings(job, layout.preset))
+    pool = pool_digest(job, layout)
     for root, ablation in layout.sibling_roots():
         sibling = Layout(root, layout.data_dir, layout.preset)
         named = {"": {}} if ablation is None else ABLATIONS[ablation]
         for variant, overrides in named.items():
             twin = replace(job, variant=variant, overrides=tuple(sorted(overrides.items())))
-            if _without_identity(job_settings(twin, layout.preset)) == computes and is_done(twin, sibling):
+            if _without_identity(job_settings(twin, layout.preset)) != computes or not is_done(twin, sibling):
+                continue
+            # Made on another pool than the one this folder's offline result names: another run.
+            if _same_pool(_read_done(os.path.join(sibling.job_dir(twin), "done.json")) or {}, pool):
                 return twin, sibling.job_dir(twin)
     return None
 
