@@ -20,8 +20,6 @@ from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
 
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.scores import normalized_score
-from sb3_hip3.envs import novel_env_id
-from sb3_hip3.hip3 import HiP3
 
 
 def episode_gait(model, env: gym.Env) -> tuple[float, int, float, float]:
@@ -46,7 +44,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     args = parser.parse_args()
     cell = parse_cell(args)
-    task_env = cell.env_id if args.task == "same" else novel_env_id(cell.env_id)
+    task_env = cell.task_env_id(args.task)
     title = f"What each pool policy does ({args.preset}, {args.cell}, {args.task} task, {args.episodes} episodes each)"
     lines = [
         *markdown_head(title, __doc__),
@@ -56,8 +54,7 @@ def main() -> None:
     ]
     for seed in args.seeds:
         env = gym.make(task_env)
-        for entry in cell.pool(seed):
-            model = entry.load_model("cpu", HiP3.pool_algorithm)
+        for entry, model in cell.policies(seed):
             # As EvaluationCallback: the env reseeded once, the episodes continuing from that RNG state.
             env.reset(seed=evaluation_seed(seed))
             episodes = np.array([episode_gait(model, env) for _ in range(args.episodes)])

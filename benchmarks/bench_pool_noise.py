@@ -62,12 +62,10 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     for seed in args.seeds:
-        pool = cell.pool(seed)
         first = evaluation_seed(seed)
         assert first is not None
         means, errors, long_means, vectors = [], [], [], []
-        for entry in pool:
-            model = entry.load_model("cpu", HiP3.pool_algorithm)
+        for entry, model in cell.policies(seed):
             returns = episode_returns(model, env, args.episodes, first)
             std = float(returns.std(ddof=1))
             means.append(float(returns[:POOL_EPISODES].mean()))

@@ -20,8 +20,6 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.common.scores import normalized_score
-from sb3_hip3.envs import novel_env_id
-from sb3_hip3.hip3 import HiP3
 from sb3_hip3.hyperparameters import load_hyperparams
 
 
@@ -32,7 +30,7 @@ def main() -> None:
     args = parser.parse_args()
     cell = parse_cell(args)
     env_id = cell.env_id
-    task_env = env_id if args.task == "same" else novel_env_id(env_id)
+    task_env = cell.task_env_id(args.task)
     n_episodes = int(load_hyperparams("hip3", env_id, preset=args.preset)["n_eval_episodes"])
     title = f"Each pool policy alone, scored as a deployed policy ({args.preset}, {args.cell}, {args.task} task)"
     lines = [
@@ -42,10 +40,8 @@ def main() -> None:
         "|---|---|---|---|---|",
     ]
     for seed in args.seeds:
-        pool = cell.pool(seed)
         env = Monitor(gym.make(task_env))
-        for entry in pool:
-            model = entry.load_model("cpu", HiP3.pool_algorithm)
+        for entry, model in cell.policies(seed):
             # As EvaluationCallback: the env reseeded once, the episodes continuing from that RNG state.
             env.reset(seed=evaluation_seed(seed))
             mean_return, _ = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)

@@ -22,7 +22,6 @@ from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
 from sb3_hip3.benchmark import Job, Layout
 from sb3_hip3.benchmark.runners import build_hip3
 from sb3_hip3.data import load_dataset
-from sb3_hip3.envs import novel_env_id
 
 
 def same_actor(model: Any, other: Any) -> bool:
@@ -53,7 +52,7 @@ def main() -> None:
         hip3.topk_finalists, hip3.topk_finalist_episodes = args.finalists, args.finalist_episodes
         # With the pool in place the offline stage only reloads it.
         hip3.learn_offline(load_dataset(cell.layout.dataset_path(job.env_id, job.dataset), env_id=job.env_id))
-        task_env = cell.env_id if args.task == "same" else novel_env_id(cell.env_id)
+        task_env = cell.task_env_id(args.task)
         models, steps, _, rollouts = hip3._select_online_policies(hip3._online_vec_env(task_env))
         assert hip3.pool is not None
         entries = list(hip3.pool)

@@ -7,10 +7,14 @@ import argparse
 import os
 import shlex
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 
+from stable_baselines3.common.base_class import BaseAlgorithm
+
 from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
-from sb3_hip3.hip3 import ParetoPool
+from sb3_hip3.envs import novel_env_id
+from sb3_hip3.hip3 import HiP3, ParetoPool, PoolEntry
 
 
 @dataclass(frozen=True)
@@ -28,6 +32,15 @@ class Cell:
     def pool(self, seed: int) -> ParetoPool:
         """The HiP3 pool of ``seed``."""
         return ParetoPool.load(os.path.join(self.offline_dir(seed), "pool.zip"))
+
+    def policies(self, seed: int) -> Iterator[tuple[PoolEntry, BaseAlgorithm]]:
+        """Each policy of ``seed``'s pool with its model, loaded on the CPU as the pool's algorithm."""
+        for entry in self.pool(seed):
+            yield entry, entry.load_model("cpu", HiP3.pool_algorithm)
+
+    def task_env_id(self, task: str) -> str:
+        """The env of ``task``: ``same`` is the cell's env, ``novel`` its novel variant."""
+        return self.env_id if task == "same" else novel_env_id(self.env_id)
 
 
 def add_cell_arguments(parser: argparse.ArgumentParser) -> None:
