@@ -4,7 +4,6 @@ per job (the records and the settings hash), shared artifacts per (dataset, seed
 other results folders.
 """
 
-import glob
 import hashlib
 import json
 import os
@@ -103,15 +102,12 @@ def pool_digest(job: Job, layout: Layout) -> str | None:
     if job.kind != "online" or job.method not in POOL_METHODS:
         return None
     pool_dir = layout.offline_dir(job)
-    for path in sorted(glob.glob(os.path.join(layout.root, "jobs", f"offline-{job.method}-*", "done.json"))):
-        result = _read_done(path)
-        if result is None or "job" not in result:
-            continue
-        recorded = result["job"]
-        offline = Job(**{**recorded, "overrides": tuple(tuple(pair) for pair in recorded.get("overrides", ()))})
-        if (offline.env_id, offline.dataset, offline.seed) != (job.env_id, job.dataset, job.seed):
-            continue
-        if layout.offline_dir(offline) == pool_dir and result.get("settings_hash") == settings_hash(offline, layout.preset):
+    for result in finished_results(layout, "offline"):
+        offline = _job_of(result)
+        same_run = (offline.method, offline.env_id, offline.dataset, offline.seed) == (
+            job.method, job.env_id, job.dataset, job.seed
+        )  # fmt: skip
+        if same_run and layout.offline_dir(offline) == pool_dir:
             return hashlib.sha1(json.dumps(result.get("records", []), sort_keys=True).encode()).hexdigest()
     return None
 
@@ -199,13 +195,9 @@ def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> tup
         other = Layout(root, layout.data_dir, layout.preset)
         path = os.path.join(other.job_dir(job), "done.json")
         artifact = other.ensemble_path(job.env_id, job.dataset, job.seed)
-        if not (os.path.exists(path) and os.path.exists(artifact)):
+        result = _read_done(path)
+        if result is None or not os.path.exists(artifact):
             continue
-        with open(path) as file:
-            try:
-                result = json.load(file)
-            except json.JSONDecodeError:
-                continue
         records = result.get("records") or [{}]
         if result.get("settings_hash") == expected and records[0].get("dataset_sha256") == dataset_sha256:
             return artifact, result["records"]
@@ -226,9 +218,13 @@ def finished_results(layout: Layout, kind: str) -> Iterator[dict[str, Any]]:
             continue
         with open(done) as file:
             result = json.load(file)
-        job = result["job"]
         # Results of other settings (an older revision, an edited YAML) stay on disk but out of the report; an
         # offline job's records (its pool table) stay reportable when its artifact was not committed.
-        overrides = tuple((key, value) for key, value in job["overrides"])
-        if job["kind"] == kind and has_current_result(Job(**{**job, "overrides": overrides}), layout):
+        if result["job"]["kind"] == kind and has_current_result(_job_of(result), layout):
             yield result
+
+
+def _job_of(result: dict[str, Any]) -> Job:
+    """The job a ``done.json`` records (its overrides back to the tuple of pairs a job holds)."""
+    job = result["job"]
+    return Job(**{**job, "overrides": tuple((key, value) for key, value in job["overrides"])})
