@@ -19,6 +19,8 @@ can do that, and the variants take them apart:
 - ``pessimistic_actor_only``: the actor alone climbs ``Q_r + c Q_u`` of both frozen offline critics, c putting
   ``Q_u`` in its reference vector's share (``v_u / (hi_u - lo_u)`` against ``v_r / (hi_r - lo_r)``).
 - ``tradeoff``: HiP3's ``online_objective="tradeoff"``: each arm climbs ``Q_r + w Q_u`` on ``r + w u_hat`` online.
+- ``tradeoff_start``: HiP3's ``online_objective="tradeoff_start"``: each arm's critic starts as ``Q_r + w Q_u`` and
+  learns the reward alone (its pessimism fades through the bootstrap, as MOPO's penalty does under MBPO).
 - ``keep_adam``: ``default``, the arms keeping their offline Adam moments (the learner clears them).
 - ``real_ratio<x>``: x of every batch from real transitions (MBPO's 0.05 in every preset).
 - ``anchor<b>[@<n>]``: HiP3's ``anchor_coef=b`` (and ``anchor_steps=n``): after each update the trained arm's actor
@@ -326,6 +328,7 @@ def _variant(name: str) -> Callable[[HiP3], Hook]:
         "critic_frozen": lambda hip3: _Restore(("critic", "critic_target"), None),
         "pessimistic_actor_only": _pessimistic_actor_only,
         "tradeoff": setting("online_objective", "tradeoff"),
+        "tradeoff_start": setting("online_objective", "tradeoff_start"),
         "keep_adam": _snapshot_adam,
         "keep_pool": setting("keep_pool_policies", True),
         "warm": setting("warm_start_bandit", True),

@@ -53,8 +53,9 @@ paper: &paper
   # cut into the choices it would hold; false: a fresh bandit (Alg. 1 line 16).
   warm_start_bandit: false
   # Not in the paper: with keep_pool_policies, a copy's episode returns are measured on every n-th real episode only,
-  # in which it acts deterministically for its first topk_horizon steps, as its kept policy's were (0: on every
-  # episode, as it explored); deployment compares each side's last deployment_window returns.
+  # in which it acts deterministically for its first topk_horizon steps (whole episodes with topk_finalists), as its
+  # kept policy's were (0: on every episode, as it explored); deployment compares each side's last deployment_window
+  # returns, on the measure that ranked the top K.
   deployment_test_every: 0
   deployment_window: 10
   # Not in the paper: with keep_pool_policies, deployment acts with the bandit's choice per state ('bandit', Alg. 1)

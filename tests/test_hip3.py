@@ -480,7 +480,7 @@ def test_top_k_finalists_are_ranked_on_their_whole_episodes(offline_hip3, monkey
             HiP3("Hopper-v4", **{**TINY_HIP3, **bad})
 
 
-def test_top_k_finalists_play_whole_episodes_in_the_budget_and_the_kept_side_records_their_starts(
+def test_top_k_finalists_play_whole_episodes_in_the_budget_and_deployment_compares_whole_episodes(
     offline_hip3, monkeypatch, tmp_path
 ):
     settings = {"keep_pool_policies": True, "warm_start_bandit": True, "topk_finalists": 3, "topk_finalist_episodes": 2}
@@ -493,7 +493,14 @@ def test_top_k_finalists_play_whole_episodes_in_the_budget_and_the_kept_side_rec
         kept.append(chosen)
         return chosen
 
+    kept_learner, make_learner = [], offline_hip3._make_learner
+
+    def make_and_keep(*args):
+        kept_learner.append(make_learner(*args))
+        return kept_learner[-1]
+
     monkeypatch.setattr(offline_hip3, "_select_online_policies", select_and_keep)
+    monkeypatch.setattr(offline_hip3, "_make_learner", make_and_keep)
     CountingWrapper.steps = 0
     offline_hip3.finetune(CountingWrapper(gym.make("Hopper-v4")), total_timesteps=400, log_dir=str(tmp_path))
     _, steps, transitions, rollouts = kept[0]
@@ -505,9 +512,12 @@ def test_top_k_finalists_play_whole_episodes_in_the_budget_and_the_kept_side_rec
         assert len(whole) == 2 and all(len(episode) <= horizon for episode in first)
         # A finalist's episodes run to their end (termination or the time limit), past the first stage's cut.
         assert all(bool(episode[-1][4][0]) for episode in whole)
-        # The kept side holds each selection episode's first topk_horizon steps, as the copies' episodes are cut.
-        returns = [sum(float(t[3][0]) for t in episode[:horizon]) for episode in episodes]
+        # The kept side holds the finalist episodes' whole returns, the measure that ranked the top K, and the copies'
+        # episodes are measured whole too: a cut return would favour a policy that earns fast and falls.
+        returns = [sum(float(t[3][0]) for t in episode) for episode in whole]
+        assert offline_hip3.bandit.counts[k, 0] == len(returns)
         np.testing.assert_allclose(offline_hip3.bandit.recent[k, 0, : len(returns)], returns)
+    assert offline_hip3.deployment_horizon(1000) == 1000 and kept_learner[0].episode_start.choice.horizon == 1000
 
 
 class TrainingStartProbe(BaseCallback):
@@ -690,6 +700,22 @@ def test_tradeoff_arms_train_q_r_plus_weighted_q_u_on_the_reward_plus_weighted_u
     assert probe.end["updates"] > 0
     assert not torch.allclose(probe.end["q_u"][0], start["q_u"][0])
     assert not torch.allclose(probe.end["q_r"][0], start["q_r"][0])
+
+
+def test_tradeoff_start_arms_start_from_q_r_plus_weighted_q_u_and_learn_the_reward_alone(offline_hip3, monkeypatch):
+    probe = CriticProbe()
+    monkeypatch.setattr(offline_hip3, "online_objective", "tradeoff_start")
+    # No u_hat is read online: the utility of the online model is never built.
+    monkeypatch.setattr(offline_hip3, "_utility_fn", lambda ensemble: pytest.fail("tradeoff_start reads no u_hat"))
+    offline_hip3.finetune("Hopper-v4", total_timesteps=150, callback=probe)
+    start, model = probe.start, offline_hip3.arm_models[probe.start["arm"]]
+    weight = model.utility_weight()
+    for q, q_r, q_u in zip(start["critic"], start["q_r"], start["q_u"]):
+        torch.testing.assert_close(q, q_r + weight * q_u)
+    # The sampled rewards are the reward's own, and both critics learn from them.
+    assert start["bonus"] is None and not start["critic_is_policys"]
+    assert probe.end["updates"] > 0
+    assert not torch.allclose(probe.end["q_u"][0], start["q_u"][0])
 
 
 def test_reward_objective_is_plain_sac_on_the_reward(offline_hip3):

@@ -53,7 +53,14 @@ from sb3_hip3.benchmark.report import (
     switch_summary,
     write_report,
 )
-from sb3_hip3.benchmark.runners import POOL_EPISODES, build_hip3, execute, run_offline_job, run_online_job
+from sb3_hip3.benchmark.runners import (
+    POOL_EPISODES,
+    build_hip3,
+    execute,
+    online_learner_kwargs,
+    run_offline_job,
+    run_online_job,
+)
 from sb3_hip3.benchmark.schedule import (
     ablation_variants,
     check_ablation,
@@ -90,11 +97,11 @@ from sb3_hip3.benchmark.store import (
 __all__ = [
     "ABLATIONS", "DATASET_FREE_METHODS", "DEFAULT_METHODS", "FAMILY_ENV_IDS", "METHODS", "METHOD_REVISIONS",
     "METHOD_SETTINGS", "NEUTRAL_SETTINGS", "ONLINE_ONLY_KEYS", "ONLINE_REVISIONS", "PEER_METHODS", "POOL_EPISODES",
-    "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job",
-    "Layout", "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs",
-    "collect_switch", "default_variant", "execute", "finished_ensemble_twin", "finished_results", "finished_twin",
-    "has_current_result", "hip3_standing", "is_done", "job_settings", "jobs_to_run", "main", "method_settings",
-    "offline_updates", "plan", "pool_digest", "pool_summary", "prerequisites", "preset_settings", "results_folder",
-    "rewrite_report", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash", "summary_table",
-    "switch_summary", "write_report",
+    "RUN_COLUMNS", "SETTING_REVISIONS", "SWITCH_COLUMNS", "SWITCH_METHODS", "TASKS", "TRACKED_CELLS", "Job", "Layout",
+    "ablation_variants", "budget", "build_hip3", "check_ablation", "collect_pools", "collect_runs", "collect_switch",
+    "default_variant", "execute", "finished_ensemble_twin", "finished_results", "finished_twin", "has_current_result",
+    "hip3_standing", "is_done", "job_settings", "jobs_to_run", "main", "method_settings", "offline_updates",
+    "online_learner_kwargs", "plan", "pool_digest", "pool_summary", "prerequisites", "preset_settings",
+    "results_folder", "rewrite_report", "run_benchmark", "run_offline_job", "run_online_job", "settings_hash",
+    "summary_table", "switch_summary", "write_report",
 ]  # fmt: skip

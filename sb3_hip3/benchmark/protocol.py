@@ -67,7 +67,9 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # Where each reference vector's critics start: at 0 (SB3's initialization, Alg. 2) or at the data's mean returns.
     "critic_start": {"critics from 0": {"critic_init": "zero"}, "critics from the data": {"critic_init": "data"}},
     "psi": {"psi=0.985": {"constraint_threshold": 0.985}, "psi=-0.999": {"constraint_threshold": -0.999}},
-    "online": {f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff")},
+    "online": {
+        f"online={objective}": {"online_objective": objective} for objective in ("reward", "tradeoff", "tradeoff_start")
+    },
     # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
     "ascent": {"ascent=mgda": {}, "ascent=unit": {"mosaic_kwargs": "dict(ascent_scale='unit')"}},
     # mini's budget: 10,000 real steps, the decaying anchors released at half of it. The weight anchor (anchor_coef)

@@ -156,6 +156,31 @@ def run_offline_job(job: Job, layout: Layout, preset: str, device: str, pool_job
     return None
 
 
+def online_learner_kwargs(job: Job, preset: str) -> dict[str, Any]:
+    """
+    The constructor arguments of a SAC, MBPO or MOPO + MBPO online job's learner
+    (:func:`~sb3_hip3.recipes.make_online_learner`) under ``preset``.
+    """
+    settings = method_settings(job, preset)
+    hyperparams = {**_sac_kwargs(settings), "gradient_steps": settings["gradient_steps"]}
+    if job.method == "sac":
+        hyperparams["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+        return hyperparams
+    hyperparams.update(
+        ensemble_kwargs=settings["ensemble_kwargs"],
+        model_train_freq=settings["model_train_freq"],
+        rollout_schedule=MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
+        rollout_batch_size=settings["online_rollout_batch_size"],
+        model_retain_epochs=settings["model_retain_epochs"],
+        real_ratio=settings["real_ratio"],
+        model_fit_kwargs=settings["model_fit_kwargs"],
+    )
+    # MOPO + MBPO starts from a trained policy: it learns from its first real step.
+    sac_start = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
+    hyperparams["learning_starts"] = 0 if job.method == "mopo_mbpo" else sac_start
+    return hyperparams
+
+
 def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[dict[str, Any]]:
     settings = method_settings(job, preset)
     task_env = job.env_id if job.task == "same" else novel_env_id(job.env_id)
@@ -181,28 +206,13 @@ def run_online_job(job: Job, layout: Layout, preset: str, device: str) -> list[d
             hidden_sizes=settings["policy_kwargs"]["net_arch"],
         )
     env = Monitor(gym.make(task_env))
-    hyperparams = {**_sac_kwargs(settings), "gradient_steps": settings["gradient_steps"]}
     offline = None
-    if job.method == "sac":
-        hyperparams["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
-    else:
-        hyperparams.update(
-            ensemble_kwargs=settings["ensemble_kwargs"],
-            model_train_freq=settings["model_train_freq"],
-            rollout_schedule=MBPO_ROLLOUT_SCHEDULES[env_family(job.env_id)],
-            rollout_batch_size=settings["online_rollout_batch_size"],
-            model_retain_epochs=settings["model_retain_epochs"],
-            real_ratio=settings["real_ratio"],
-            model_fit_kwargs=settings["model_fit_kwargs"],
-        )
-        if job.method == "mbpo":
-            hyperparams["learning_starts"] = load_hyperparams("sac", job.env_id, preset=preset).get("learning_starts", 100)
-        else:
-            offline_job = Job("offline", "mopo_mbpo", job.env_id, job.dataset, job.seed)
-            mopo = MOPO.load(os.path.join(layout.offline_dir(offline_job), "mopo.zip"), device=device)
-            ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
-            offline = (mopo, ensemble)
-            hyperparams["learning_starts"] = 0
+    if job.method == "mopo_mbpo":
+        offline_job = Job("offline", "mopo_mbpo", job.env_id, job.dataset, job.seed)
+        mopo = MOPO.load(os.path.join(layout.offline_dir(offline_job), "mopo.zip"), device=device)
+        ensemble = ProbabilisticEnsemble.load(layout.ensemble_path(job.env_id, job.dataset, job.seed), device=device)
+        offline = (mopo, ensemble)
+    hyperparams = online_learner_kwargs(job, preset)
     model = make_online_learner(job.method, env, job.env_id, hyperparams, offline=offline, seed=job.seed, device=device)
     return learn_online(
         model,

@@ -25,7 +25,7 @@ from sb3_hip3.hyperparameters import load_hyperparams
 METHOD_REVISIONS = {"hip3": 3, "ls_pool": 3, "sac": 2, "mbpo": 2, "mopo_mbpo": 3, "d3rlpy_calql": 2, "d3rlpy_iql": 2}
 #: Raised instead when a change alters only a method's online stage: its online jobs rerun, its finished offline
 #: pools (the long part of a HiP3 run) stay current. 0 is left out of the hash (the results made before it existed).
-ONLINE_REVISIONS = {"hip3": 1, "ls_pool": 1, "mopo_mbpo": 0}
+ONLINE_REVISIONS = {"hip3": 2, "ls_pool": 2, "mopo_mbpo": 0}
 _SAC_KEYS = (
     "learning_rate", "batch_size", "gamma", "tau", "policy_kwargs", "gradient_steps", "n_timesteps", "eval_freq",
     "n_eval_episodes",

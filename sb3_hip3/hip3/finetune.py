@@ -394,6 +394,8 @@ class HierarchicalSAC(SAC):
     :param tradeoff: every arm that has a ``Q_u`` critic (a MOSAIC policy) keeps its offline trade-off online: SAC
         trains ``Q_r + w Q_u`` on the reward ``r + w u_hat``, w its :meth:`~sb3_hip3.mosaic.MOSAIC.utility_weight`.
         ``False`` (default): every arm is plain SAC on the reward (Alg. 1 line 27 as written).
+    :param utility_bonus: with ``tradeoff``, whether the sampled rewards get ``w u_hat`` (default); ``False``: the
+        ``Q_r + w Q_u`` critic learns the reward alone, its offline pessimism fading through the bootstrap.
     :param uncertainty_brake: c >= 0: every arm's actor climbs ``Q + c u_hat`` (:class:`UncertaintyBrake`), the
         critic unchanged; 0 (default, Alg. 1): no brake.
     :param anchor_coef: b_0: after each update, the trained arm's actor weights move the fraction b_t of the way back
@@ -436,6 +438,7 @@ class HierarchicalSAC(SAC):
         max_ent_coef: float | None = None,
         utility_fn: UtilityFn | None = None,
         tradeoff: bool = False,
+        utility_bonus: bool = True,
         uncertainty_brake: float = 0.0,
         anchor_coef: float = 0.0,
         behaviour_anchor: float = 0.0,
@@ -449,7 +452,7 @@ class HierarchicalSAC(SAC):
     ) -> None:
         if uncertainty_brake < 0.0:
             raise ValueError(f"uncertainty_brake is a weight on u_hat, >= 0: got {uncertainty_brake}")
-        if (tradeoff or uncertainty_brake > 0.0) and utility_fn is None:
+        if ((tradeoff and utility_bonus) or uncertainty_brake > 0.0) and utility_fn is None:
             raise ValueError("tradeoff and uncertainty_brake read u_hat: they need a utility_fn")
         if not 0.0 <= anchor_coef <= 1.0:
             raise ValueError(f"anchor_coef is a fraction of the way back to the switch, in [0, 1]: got {anchor_coef}")
@@ -481,11 +484,11 @@ class HierarchicalSAC(SAC):
         self.policy_class = type(first.policy)
         if self.n_envs != 1:
             raise ValueError(f"The bandit picks one policy per real step: the online env must be one env, got {self.n_envs}")
-        if tradeoff and not isinstance(self.replay_buffer, MixedReplayBuffer):
+        if tradeoff and utility_bonus and not isinstance(self.replay_buffer, MixedReplayBuffer):
             raise ValueError("tradeoff adds w u_hat to the sampled rewards: it needs replay_buffer_class=MixedReplayBuffer")
         self.max_ent_coef = max_ent_coef
         self.utility_fn = utility_fn
-        self.tradeoff, self.uncertainty_brake = tradeoff, uncertainty_brake
+        self.tradeoff, self.utility_bonus, self.uncertainty_brake = tradeoff, utility_bonus, uncertainty_brake
         self.anchor_coef, self.behaviour_anchor, self.anchor_steps = anchor_coef, behaviour_anchor, anchor_steps
         self.conservative_coef = conservative_coef
         self.bandit = bandit
@@ -616,17 +619,19 @@ class HierarchicalSAC(SAC):
         arm = Arm(policy, log_ent_coef, optimizer, offline_actor=offline_actor)
         utility_fn = self.utility_fn
         if self.tradeoff and hasattr(policy, "critic_u"):
-            assert utility_fn is not None
             weight = float(model.utility_weight())
             critic = TradeoffCritic(policy.critic, policy.critic_u, weight)
             critic.optimizer = policy.optimizer_class(critic.parameters(), lr=self.lr_schedule(1), **policy.optimizer_kwargs)
-
-            @th.no_grad()
-            def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-                return weight * utility_fn(observations, actions)
-
-            arm.critic, arm.reward_bonus = critic, bonus
+            arm.critic = critic
             arm.critic_target = TradeoffCritic(policy.critic_target, policy.critic_u_target, weight)
+            if self.utility_bonus:
+                assert utility_fn is not None
+
+                @th.no_grad()
+                def bonus(observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+                    return weight * utility_fn(observations, actions)
+
+                arm.reward_bonus = bonus
         if self.uncertainty_brake > 0.0:
             assert utility_fn is not None
             arm.critic = UncertaintyBrake(arm.critic or policy.critic, utility_fn, self.uncertainty_brake)

@@ -55,7 +55,7 @@ from sb3_hip3.mosaic.objectives import ObjectiveScale
 OFFLINE_ROLLOUT_LENGTHS = {"hopper": 5, "halfcheetah": 3, "walker2d": 1}
 TOPK_METHODS = ("online", "pareto", "model", "fqe")
 #: What the arms maximize online (see HiP3's ``online_objective``).
-ONLINE_OBJECTIVES = ("tradeoff", "reward")
+ONLINE_OBJECTIVES = ("tradeoff", "tradeoff_start", "reward")
 #: How the offline stage trains its reference vectors (see ``HiP3``'s pool_trainer).
 POOL_TRAINERS = ("process", "batched")
 #: Where each reference vector's critics start (see ``HiP3``'s critic_init).
@@ -223,6 +223,10 @@ class HiP3:
         critics; u_hat is the online model's, so the pessimism fades where the model is retrained on real data. An
         option, not the default, until the benchmark's ``online`` ablation decides it over seeds
         (``benchmarks/results/switch``: on one pool, the first updates lose the pool policies either way).
+        ``"tradeoff_start"``: the critic starts as ``Q_r + w Q_u`` and learns the real reward alone, so the
+        pessimism it starts with fades through the bootstrap as MOPO's uncertainty penalty does when MBPO fine-tunes
+        MOPO's critic on the reward (measured: MOPO's policy with a fresh critic stops learning online,
+        ``benchmarks/results/online_swap-midi-medium-replay.md``).
     :param uncertainty_brake: c >= 0: each arm's online actor climbs ``Q + c u_hat(s, a)``, u_hat of the online
         (retrained) model, its critic unchanged (:class:`~sb3_hip3.hip3.finetune.UncertaintyBrake`); c in return
         units per unit of u_hat. 0 (Alg. 1): none. Not in the paper: at the switch both offline critics rank the
@@ -249,20 +253,22 @@ class HiP3:
         fine-tuned copy (2K arms: arm k the pool's policy, arm K + k its copy): policy expansion (PEX; Zhang et al.,
         2023), not in the paper; needs ``warm_start_bandit``. Fine-tuning acts and trains with the copies as Alg. 1
         does with its arms, and :meth:`predict` deploys each policy as kept until its copy's recent real episodes
-        earned more over their first ``topk_horizon`` steps than the kept policy's top-K selection rollouts
-        (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`); a kept policy acts with its deterministic action,
+        earned more than the kept policy's top-K selection rollouts, both on the measure that ranked the top K
+        (:meth:`deployment_horizon`: the first ``topk_horizon`` steps, or whole episodes with ``topk_finalists``;
+        :class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`); a kept policy acts with its deterministic action,
         as the pool scored it. ``False`` (Alg. 1): K arms, deployed as fine-tuned.
     :param deployment_test_every: with ``keep_pool_policies``, n >= 1: a copy's episode returns are measured on every
         n-th real episode only, a deployment test in which the copy that begins it acts alone and deterministically for
-        its first ``topk_horizon`` steps (within the budget, stored and trained on as any step), so that it is
+        its first :meth:`deployment_horizon` steps (within the budget, stored and trained on as any step), so that it is
         compared with its kept policy on like returns (:class:`~sb3_hip3.hip3.finetune.EpisodeStart`); 0: on every
         episode, as it explored. Not in the paper.
     :param deployment_window: each side's last this many episode returns are what deployment compares
         (:class:`~sb3_hip3.common.bandits.PolicyExpansionBandit`'s window).
     :param deployment_choice: with ``keep_pool_policies``, which policy :meth:`predict` acts with: ``"bandit"``, the
         bandit's choice per state (Alg. 1); ``"returns"``, in every state the one policy whose deployed side (kept or
-        copy) has the highest recent mean episode return, the kept side's being its top-K selection rollouts
-        (:meth:`~sb3_hip3.common.bandits.PolicyExpansionBandit.best_policy`). Fine-tuning follows the bandit either
+        copy) has the highest recent mean episode return, the kept side's being its top-K selection rollouts on the
+        measure that ranked them (:meth:`deployment_horizon`;
+        :meth:`~sb3_hip3.common.bandits.PolicyExpansionBandit.best_policy`). Fine-tuning follows the bandit either
         way. Not in the paper: only the copies act online, so the bandit learns its choice between kept policies from
         what their copies earn.
     :param bandit_horizon: H >= 1: the bandit chooses every H real steps (and at each episode's start), its choice
@@ -824,13 +830,16 @@ class HiP3:
         )
         reads_u_hat = self.online_objective == "tradeoff" or self.uncertainty_brake > 0
         utility_fn = self._utility_fn(online_ensemble) if reads_u_hat else None
-        learner = self._make_learner(venv, dyna, total_timesteps, log_dir or os.path.join(self.run_dir, "online"), utility_fn)
+        online_spec = venv.envs[0].spec
+        horizon = self.deployment_horizon(online_spec.max_episode_steps if online_spec is not None else None)
+        log_dir = log_dir or os.path.join(self.run_dir, "online")
+        learner = self._make_learner(venv, dyna, total_timesteps, log_dir, utility_fn, horizon)
         # The selection's real steps were paid for from the budget: they are D_E's first transitions.
         assert learner.replay_buffer is not None
         for obs, next_obs, action, reward, done, infos in topk_transitions:
             learner.replay_buffer.add(obs, next_obs, learner.policy.scale_action(action), reward, done, infos)
         if self.warm_start_bandit:
-            self._warm_start_bandit(topk_rollouts)
+            self._warm_start_bandit(topk_rollouts, horizon)
         evaluation = EvaluationCallback(
             eval_env,
             self.env_id,
@@ -921,11 +930,24 @@ class HiP3:
         models = [self.pool_algorithm.load(io.BytesIO(entry.model_bytes), device=self.device) for entry in chosen]
         return models, steps, transitions, rollouts or [[] for _ in models]
 
-    def _warm_start_bandit(self, rollouts: list[Episodes]) -> None:
+    def deployment_horizon(self, time_limit: int | None) -> int:
+        """
+        The steps from an episode's start over which deployment compares a kept policy with its copy (with
+        ``keep_pool_policies``): the measure that ranked the top K, the first ``topk_horizon`` steps, or with
+        ``topk_finalists`` whole episodes (``time_limit``, the online env's).
+        """
+        if self.topk_finalists:
+            if time_limit is None:
+                raise ValueError("topk_finalists plays whole episodes: the online env needs a time limit")
+            return int(time_limit)
+        return self.topk_horizon
+
+    def _warm_start_bandit(self, rollouts: list[Episodes], horizon: int) -> None:
         """
         The bandit's first observations: each top-K policy's selection episodes, each cut into the choices the bandit
         would hold (every ``bandit_horizon`` steps, rewarded with their discounted return), credited to arm k, the
-        policy (kept as it acted there, with ``keep_pool_policies``, whose episode returns they also are).
+        policy (kept as it acted there, with ``keep_pool_policies``, whose episode returns they also are: the first
+        ``horizon`` steps of those that ranked it, the finalist episodes with ``topk_finalists``).
         """
         assert self.bandit is not None
         for k, episodes in enumerate(rollouts):
@@ -935,9 +957,13 @@ class HiP3:
                 dones = [bool(done[0]) for _, _, _, _, done, _ in episode]
                 for context, value in held_choice_returns(observations, rewards, dones, self.bandit_horizon, self.gamma):
                     self.bandit.update(k, context, value)
-                if isinstance(self.bandit, PolicyExpansionBandit):
-                    # The episode's first topk_horizon steps, as the copies' are measured (HierarchicalSAC episode_horizon).
-                    self.bandit.record_return(k, float(sum(rewards[: self.topk_horizon])))
+            if isinstance(self.bandit, PolicyExpansionBandit):
+                # The kept side's returns on the measure that ranked the top K, as the copies' are measured
+                # (HierarchicalSAC's episode_horizon). Ranked on whole episodes and deployed on cut ones, a finalist
+                # that stands loses to one that earns fast and falls (benchmarks/results/topk_replay-midi*).
+                measured = episodes[-self.topk_finalist_episodes :] if self.topk_finalists else episodes
+                for episode in measured:
+                    self.bandit.record_return(k, float(sum(float(step[3][0]) for step in episode[:horizon])))
 
     def _make_bandit(self, n_arms: int, seed: int | None) -> BaseBandit:
         """The online bandit over ``n_arms`` arms: ``bandit``, or over kept pool policies a PolicyExpansionBandit of it."""
@@ -998,7 +1024,13 @@ class HiP3:
         return utility
 
     def _make_learner(
-        self, venv: DummyVecEnv, dyna: DynaCallback, total_timesteps: int, log_dir: str, utility_fn: UtilityFn | None
+        self,
+        venv: DummyVecEnv,
+        dyna: DynaCallback,
+        total_timesteps: int,
+        log_dir: str,
+        utility_fn: UtilityFn | None,
+        deployment_horizon: int,
     ) -> HierarchicalSAC:
         assert self.bandit is not None
         n_frozen = self.n_online_policies if self.keep_pool_policies else 0
@@ -1010,7 +1042,8 @@ class HiP3:
             ent_coef_init=None if self.ent_coef == "auto" else float(self.ent_coef.split("_")[1]),
             max_ent_coef=self.max_ent_coef,
             utility_fn=utility_fn,
-            tradeoff=self.online_objective == "tradeoff",
+            tradeoff=self.online_objective in ("tradeoff", "tradeoff_start"),
+            utility_bonus=self.online_objective == "tradeoff",
             uncertainty_brake=self.uncertainty_brake,
             anchor_coef=self.anchor_coef,
             behaviour_anchor=self.behaviour_anchor,
@@ -1018,7 +1051,7 @@ class HiP3:
             anchor_steps=self.anchor_steps,
             frozen_models=self.arm_models[:n_frozen],
             bandit_horizon=self.bandit_horizon,
-            episode_horizon=self.topk_horizon if self.keep_pool_policies else None,
+            episode_horizon=deployment_horizon if self.keep_pool_policies else None,
             deployment_test_every=self.deployment_test_every,
             learning_rate=self.learning_rate,
             buffer_size=max(total_timesteps, 1),

@@ -1,0 +1,126 @@
+"""
+Whose online stage learns: offline starts fine-tuned by MOPO + MBPO's online learner, the benchmark's own
+(``MBPO.from_offline`` with the preset's ``mopo_mbpo`` settings, on the cell's task env, with the job's seed).
+
+On midi Hopper medium-replay MOPO + MBPO climbs from its offline policy (20.5 -> 59.7, 18.5 -> 78.3) while HiP3's
+fine-tuned copies of stronger pool policies fall (``copies-midi-medium-replay.md``). Either what the pool hands over
+(the actor, the ``Q_r`` pair trained on the model's reward without an entropy term, the temperature) does not
+fine-tune, or HiP3's online stage does not. The starts:
+
+- ``mopo``: the cell's MOPO policy, as the benchmark's ``mopo_mbpo`` job starts (its actor, soft critics of
+  ``r_hat - lambda u`` and temperature).
+- ``hip3:<name>``: the HiP3 pool policy ``<name>`` as the fine-tuned copies start: its actor, its ``Q_r`` pair and its
+  temperature in reward units (``MOSAIC.to_sac``).
+- ``<start>@alpha<x>``: that start with its temperature set to x (reward units); ``<start>@fresh_critic``: with the
+  critics (and targets) re-initialized, as a new SAC's, the actor kept.
+
+A HiP3 start that climbs here as MOPO's does says the copies are held back by HiP3's online stage; one that falls
+here too, by what the pool hands over. Each run is evaluated as the benchmark evaluates (the run's evaluation seed,
+deterministic episodes of the task env) every ``--eval-freq`` real steps.
+
+    python benchmarks/bench_online_swap.py --results benchmarks/results --preset midi --cell hopper-medium-replay \\
+        --seeds 0 --task novel --starts mopo hip3:ref2-plus-0 hip3:ref2-plus-0@alpha0.2 --timesteps 10000 \\
+        --out benchmarks/results/online_swap-midi-medium-replay.md
+"""
+
+import argparse
+import os
+import tempfile
+
+import gymnasium as gym
+import pandas as pd
+import torch as th
+from bench_critic_ascent import write_table
+from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
+from stable_baselines3 import SAC
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_hip3.baselines.mopo import MOPO
+from sb3_hip3.benchmark import Job, online_learner_kwargs
+from sb3_hip3.dynamics import ProbabilisticEnsemble
+from sb3_hip3.hip3 import HiP3
+from sb3_hip3.recipes import learn_online, make_online_learner
+
+
+def load_start(cell, seed: int, start: str) -> SAC:
+    """The offline SAC a start names (before its ``@`` modifiers), on the CPU."""
+    if start == "mopo":
+        path = cell.layout.offline_dir(Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed))
+        return MOPO.load(os.path.join(path, "mopo.zip"), device="cpu")
+    if start.startswith("hip3:"):
+        name = start[len("hip3:") :]
+        entries = {entry.name: entry for entry in cell.pool(seed)}
+        if name not in entries:
+            raise ValueError(f"No pool policy {name!r} in seed {seed}'s pool: {sorted(entries)}")
+        return entries[name].load_model("cpu", HiP3.pool_algorithm).to_sac()
+    raise ValueError(f"Unknown start {start!r}: 'mopo' or 'hip3:<pool policy name>'")
+
+
+def modify(model: SAC, modifier: str, seed: int) -> None:
+    """Apply one ``@`` modifier to the offline SAC in place."""
+    if modifier.startswith("alpha"):
+        assert model.log_ent_coef is not None, "alpha<x> sets a tuned temperature: the start has a fixed one"
+        with th.no_grad():
+            model.log_ent_coef.fill_(float(th.log(th.tensor(float(modifier[len("alpha") :])))))
+    elif modifier == "fresh_critic":
+        th.manual_seed(seed)
+        fresh = type(model.policy)(model.observation_space, model.action_space, model.lr_schedule, **model.policy_kwargs)
+        model.critic.load_state_dict(fresh.critic.state_dict())
+        model.critic_target.load_state_dict(fresh.critic.state_dict())
+    else:
+        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x> or fresh_critic")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_cell_arguments(parser)
+    parser.add_argument("--task", choices=("same", "novel"), default="novel")
+    parser.add_argument("--starts", nargs="+", required=True)
+    parser.add_argument("--timesteps", type=int, default=10000, help="real steps of each fine-tuning run")
+    parser.add_argument("--eval-freq", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=5, help="deterministic episodes per evaluation")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    cell = parse_cell(args)
+    task_env = cell.task_env_id(args.task)
+    csv_path = os.path.splitext(args.out)[0] + ".csv"
+    rows = pd.read_csv(csv_path).to_dict("records") if os.path.exists(csv_path) else []
+    done = {(row["start"], row["seed"]) for row in rows}
+    for seed in args.seeds:
+        job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, args.task)
+        ensemble_path = cell.layout.ensemble_path(cell.env_id, cell.kind, seed)
+        for start in args.starts:
+            if (start, seed) in done:
+                continue
+            name, *modifiers = start.split("@")
+            model = load_start(cell, seed, name)
+            for modifier in modifiers:
+                modify(model, modifier, seed)
+            ensemble = ProbabilisticEnsemble.load(ensemble_path, device="cpu")
+            learner = make_online_learner(
+                "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, args.preset),
+                offline=(model, ensemble), seed=seed, device="cpu",
+            )  # fmt: skip
+            with tempfile.TemporaryDirectory() as log_dir:
+                records = learn_online(
+                    learner, task_env, cell.env_id, args.timesteps, args.eval_freq, args.episodes, log_dir, seed=seed
+                )
+            for record in records:
+                rows.append({"start": start, "seed": seed, "online_steps": record["online_steps"],
+                             "normalized_score": record["normalized_score"]})  # fmt: skip
+            pd.DataFrame(rows).to_csv(csv_path, index=False)
+    table = pd.DataFrame(rows).pivot_table(index="start", columns="online_steps", values="normalized_score", aggfunc="mean")
+    seeds = pd.DataFrame(rows).groupby("start")["seed"].nunique()
+    title = f"Offline starts fine-tuned by MOPO + MBPO's online learner ({args.preset}, {args.cell}, {args.task} task)"
+    lines = [*markdown_head(title, __doc__), "", "Mean normalized score over the seeds at each real step:", ""]
+    lines.append("| start | seeds | " + " | ".join(str(int(step)) for step in table.columns) + " |")
+    lines.append("|---|---|" + "---|" * len(table.columns))
+    for start in args.starts:
+        if start in table.index:
+            values = " | ".join(f"{value:.1f}" for value in table.loc[start])
+            lines.append(f"| {start} | {seeds[start]} | {values} |")
+    write_table(lines, args.out, append=False)
+
+
+if __name__ == "__main__":
+    main()
