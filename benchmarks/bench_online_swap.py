@@ -12,7 +12,9 @@ fine-tune, or HiP3's online stage does not. The starts:
 - ``hip3:<name>``: the HiP3 pool policy ``<name>`` as the fine-tuned copies start: its actor, its ``Q_r`` pair and its
   temperature in reward units (``MOSAIC.to_sac``).
 - ``<start>@alpha<x>``: that start with its temperature set to x (reward units); ``<start>@fresh_critic``: with the
-  critics (and targets) re-initialized, as a new SAC's, the actor kept.
+  critics (and targets) re-initialized, as a new SAC's, the actor kept; ``<start>@mopo_critic<n>``: with the critics
+  re-fit as MOPO's offline stage fits its own, n SAC updates on MOPO's model env (reward ``r_hat - lambda u``, h and
+  lambda MOPO's, rollouts acted by the start's policy), the actor and temperature held. Modifiers apply in order.
 
 A HiP3 start that climbs here as MOPO's does says the copies are held back by HiP3's online stage; one that falls
 here too, by what the pool hands over. Each run is evaluated as the benchmark evaluates (the run's evaluation seed,
@@ -31,18 +33,21 @@ import gymnasium as gym
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
-from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
+from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
 from stable_baselines3 import SAC
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_hip3.baselines.mopo import MOPO
-from sb3_hip3.benchmark import Job, online_learner_kwargs
-from sb3_hip3.dynamics import ProbabilisticEnsemble
+from sb3_hip3.benchmark import Job, Layout, online_learner_kwargs
+from sb3_hip3.benchmark.runners import mopo_training_kwargs
+from sb3_hip3.data import load_dataset
+from sb3_hip3.dynamics import ModelEnvVecEnv, ProbabilisticEnsemble
 from sb3_hip3.hip3 import HiP3
 from sb3_hip3.recipes import learn_online, make_online_learner
 
 
-def load_start(cell, seed: int, start: str) -> SAC:
+def load_start(cell: Cell, seed: int, start: str) -> SAC:
     """The offline SAC a start names (before its ``@`` modifiers), on the CPU."""
     if start == "mopo":
         path = cell.layout.offline_dir(Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed))
@@ -56,9 +61,39 @@ def load_start(cell, seed: int, start: str) -> SAC:
     raise ValueError(f"Unknown start {start!r}: 'mopo' or 'hip3:<pool policy name>'")
 
 
-def modify(model: SAC, modifier: str, seed: int) -> None:
+def refit_critic(model: SAC, cell: Cell, seed: int, updates: int, data_dir: str) -> None:
+    """``model``'s critics (and targets) re-fit by ``updates`` of MOPO's offline SAC steps, its actor and alpha held."""
+    layout = Layout(cell.layout.root, data_dir, cell.layout.preset)
+    dataset = load_dataset(layout.dataset_path(cell.env_id, cell.kind), env_id=cell.env_id)
+    job = Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed)
+    kwargs = mopo_training_kwargs(job, layout, cell.layout.preset, dataset, "cpu")
+    model_env = ModelEnvVecEnv(
+        kwargs["ensemble"], dataset.observations, env_id=cell.env_id, horizon=kwargs["rollout_length"],
+        n_envs=kwargs["rollout_batch_size"], seed=seed,
+    )  # fmt: skip
+    mopo = MOPO("MlpPolicy", model_env, penalty_coef=kwargs["penalty_coef"], seed=seed, device="cpu", **kwargs["sac_kwargs"])
+    if mopo.real_ratio > 0:
+        mopo.set_dataset(dataset)
+    mopo.policy.load_state_dict(model.policy.state_dict())
+    assert mopo.log_ent_coef is not None and model.log_ent_coef is not None
+    mopo.log_ent_coef.data.copy_(model.log_ent_coef.data)
+    # SB3 resets the optimizers' learning rates every update: the held ones skip their steps instead.
+    for optimizer in (mopo.actor.optimizer, mopo.ent_coef_optimizer):
+        optimizer.step = lambda *args, **kwargs: None  # type: ignore[method-assign]
+    with tempfile.TemporaryDirectory() as log_dir:
+        mopo.set_logger(configure(log_dir, ["csv"]))
+        mopo.learn(updates * kwargs["rollout_batch_size"])
+    model.critic.load_state_dict(mopo.critic.state_dict())
+    model.critic_target.load_state_dict(mopo.critic_target.state_dict())
+
+
+def modify(model: SAC, modifier: str, seed: int, cell: Cell, data_dir: str | None) -> None:
     """Apply one ``@`` modifier to the offline SAC in place."""
-    if modifier.startswith("alpha"):
+    if modifier.startswith("mopo_critic"):
+        if data_dir is None:
+            raise ValueError("mopo_critic<n> rolls out MOPO's model env from the dataset: pass --data-dir")
+        refit_critic(model, cell, seed, int(modifier[len("mopo_critic") :]), data_dir)
+    elif modifier.startswith("alpha"):
         assert model.log_ent_coef is not None, "alpha<x> sets a tuned temperature: the start has a fixed one"
         with th.no_grad():
             model.log_ent_coef.fill_(float(th.log(th.tensor(float(modifier[len("alpha") :])))))
@@ -68,7 +103,7 @@ def modify(model: SAC, modifier: str, seed: int) -> None:
         model.critic.load_state_dict(fresh.critic.state_dict())
         model.critic_target.load_state_dict(fresh.critic.state_dict())
     else:
-        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x> or fresh_critic")
+        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic or mopo_critic<n>")
 
 
 def main() -> None:
@@ -79,6 +114,7 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=10000, help="real steps of each fine-tuning run")
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=5, help="deterministic episodes per evaluation")
+    parser.add_argument("--data-dir", help="folder of the ready datasets (mopo_critic<n> only)")
     args = parser.parse_args()
     th.set_num_threads(1)
     cell = parse_cell(args)
@@ -95,7 +131,7 @@ def main() -> None:
             name, *modifiers = start.split("@")
             model = load_start(cell, seed, name)
             for modifier in modifiers:
-                modify(model, modifier, seed)
+                modify(model, modifier, seed, cell, args.data_dir)
             ensemble = ProbabilisticEnsemble.load(ensemble_path, device="cpu")
             learner = make_online_learner(
                 "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, args.preset),

@@ -1,0 +1,86 @@
+"""
+What an offline start is at the switch, for the starts of ``bench_online_swap.py`` (``mopo``, ``hip3:<name>``): the
+policy's log-std at a reset state, its mean return per stochastic and per deterministic episode, and its critic's
+value of the first state (``Q(s0)``, the twin minimum at the deterministic action) against the episode's real
+discounted return ``G0``, on the cell's task and on its novel variant.
+
+Reads a benchmark run's artifacts (no training). Episodes seeded from 100 (return) and 200 (Q against G).
+
+    python benchmarks/bench_start_profile.py --results benchmarks/results --preset midi --cell hopper-medium-replay \\
+        --seeds 0 --starts mopo hip3:ref2-plus-0 --episodes 5 \\
+        --out benchmarks/results/start_profile-midi-medium-replay.md
+"""
+
+import argparse
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from bench_critic_ascent import write_table
+from bench_online_swap import load_start
+from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
+from stable_baselines3 import SAC
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+import sb3_hip3.envs  # noqa: F401  (registers the novel ids)
+
+
+def value_against_return(model: SAC, env: gym.Env, n_episodes: int, gamma: float) -> tuple[float, float]:
+    """Mean ``Q(s0, mu(s0))`` and mean real discounted return from s0 over deterministic episodes."""
+    values, returns = [], []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=200 + episode)
+        first, rewards, done = obs, [], False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(float(reward))
+            done = terminated or truncated
+        returns.append(float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards)))))
+        with th.no_grad():
+            state, _ = model.policy.obs_to_tensor(first)
+            action = model.actor(state, deterministic=True)
+            values.append(float(th.min(*model.critic(state, action)).item()))
+    return float(np.mean(values)), float(np.mean(returns))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_cell_arguments(parser)
+    parser.add_argument("--starts", nargs="+", required=True)
+    parser.add_argument("--episodes", type=int, default=5)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    cell = parse_cell(args)
+    title = f"Offline starts at the switch ({args.preset}, {args.cell})"
+    lines = [
+        *markdown_head(title, __doc__),
+        "",
+        "| seed | start | task | log-std at a reset state | stochastic return | deterministic return | Q(s0) | G0 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for seed in args.seeds:
+        for start in args.starts:
+            model = load_start(cell, seed, start)
+            for task in ("same", "novel"):
+                env = Monitor(gym.make(cell.task_env_id(task)))
+                state, _ = model.policy.obs_to_tensor(env.reset(seed=1)[0])
+                with th.no_grad():
+                    _, log_std, _ = model.actor.get_action_dist_params(state)
+                scores = []
+                for deterministic in (False, True):
+                    env.reset(seed=100)
+                    mean_return, _ = evaluate_policy(model, env, args.episodes, deterministic=deterministic)
+                    scores.append(float(mean_return))
+                value, discounted = value_against_return(model, env, min(args.episodes, 3), model.gamma)
+                log_stds = ", ".join(f"{x:.2f}" for x in log_std[0].tolist())
+                lines.append(
+                    f"| {seed} | {start} | {task} | {log_stds} | {scores[0]:.0f} | {scores[1]:.0f} | {value:.1f} | "
+                    f"{discounted:.1f} |"
+                )
+    write_table(lines, args.out, append=False)
+
+
+if __name__ == "__main__":
+    main()
