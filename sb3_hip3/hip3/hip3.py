@@ -141,6 +141,12 @@ def _check_online_departures(
             raise ValueError(f"{name} counts real episodes, an integer >= {least}: got {value!r}")
 
 
+def _time_limit(venv: DummyVecEnv) -> int | None:
+    """The online env's episode limit in steps (its ``TimeLimit``), None where it has none."""
+    spec = venv.envs[0].spec
+    return None if spec is None or spec.max_episode_steps is None else int(spec.max_episode_steps)
+
+
 def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: int) -> None:
     """A clear error for a second selection stage (HiP3's ``topk_finalists``) out of range or without real rollouts."""
     for name, value, least in (("topk_finalists", finalists, 0), ("topk_finalist_episodes", finalist_episodes, 1)):
@@ -830,8 +836,7 @@ class HiP3:
         )
         reads_u_hat = self.online_objective == "tradeoff" or self.uncertainty_brake > 0
         utility_fn = self._utility_fn(online_ensemble) if reads_u_hat else None
-        online_spec = venv.envs[0].spec
-        horizon = self.deployment_horizon(online_spec.max_episode_steps if online_spec is not None else None)
+        horizon = self.deployment_horizon(_time_limit(venv))
         log_dir = log_dir or os.path.join(self.run_dir, "online")
         learner = self._make_learner(venv, dyna, total_timesteps, log_dir, utility_fn, horizon)
         # The selection's real steps were paid for from the budget: they are D_E's first transitions.
@@ -899,10 +904,9 @@ class HiP3:
             order = np.argsort([-entry.info["fqe"] for entry in self.pool], kind="stable")[:k]
             chosen = [self.pool[int(i)] for i in order]
         else:
-            limit = venv.envs[0].spec.max_episode_steps if venv.envs[0].spec is not None else None
-            if self.topk_finalists and limit is None:
-                # Before the first stage, so that no real step is spent on a selection that cannot finish.
-                raise ValueError("topk_finalists plays whole episodes: the online env needs a time limit")
+            # Read before the first stage, so that no real step is spent on a selection that cannot finish: the
+            # finalists' episodes are the ones deployment compares.
+            episode_length = self.deployment_horizon(_time_limit(venv)) if self.topk_finalists else None
             scores, seen_by = [], []
             for entry in self.pool:
                 # Not entry.load_model: caching all pool models would keep every one of them in memory.
@@ -912,11 +916,11 @@ class HiP3:
                 seen_by.append(seen)
             order = np.argsort(-np.asarray(scores), kind="stable")
             if self.topk_finalists:
-                assert limit is not None
+                assert episode_length is not None
                 finalists, finals = order[: max(self.topk_finalists, k)], []
                 for i in finalists.tolist():
                     model = self.pool_algorithm.load(io.BytesIO(self.pool[i].model_bytes), device=self.device)
-                    score, seen = self._short_rollouts(model, venv, self.topk_finalist_episodes, int(limit))
+                    score, seen = self._short_rollouts(model, venv, self.topk_finalist_episodes, episode_length)
                     finals.append(score)
                     seen_by[i] = seen_by[i] + seen
                 order = np.concatenate([finalists[np.argsort(-np.asarray(finals), kind="stable")], order[len(finalists) :]])
