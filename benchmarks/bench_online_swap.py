@@ -14,7 +14,9 @@ fine-tune, or HiP3's online stage does not. The starts:
 - ``<start>@alpha<x>``: that start with its temperature set to x (reward units); ``<start>@fresh_critic``: with the
   critics (and targets) re-initialized, as a new SAC's, the actor kept; ``<start>@mopo_critic<n>``: with the critics
   re-fit as MOPO's offline stage fits its own, n SAC updates on MOPO's model env (reward ``r_hat - lambda u``, h and
-  lambda MOPO's, rollouts acted by the start's policy), the actor and temperature held. Modifiers apply in order.
+  lambda MOPO's, rollouts acted by the start's policy), the actor and temperature held; ``<start>@mopo_sac<n>``: the
+  same n updates training the actor and temperature too (MOPO's offline stage continued from the start). Modifiers
+  apply in order.
 
 A HiP3 start that climbs here as MOPO's does says the copies are held back by HiP3's online stage; one that falls
 here too, by what the pool hands over. Each run is evaluated as the benchmark evaluates (the run's evaluation seed,
@@ -28,6 +30,7 @@ deterministic episodes of the task env) every ``--eval-freq`` real steps.
 import argparse
 import os
 import tempfile
+from typing import Any
 
 import gymnasium as gym
 import pandas as pd
@@ -61,8 +64,11 @@ def load_start(cell: Cell, seed: int, start: str) -> SAC:
     raise ValueError(f"Unknown start {start!r}: 'mopo' or 'hip3:<pool policy name>'")
 
 
-def refit_critic(model: SAC, cell: Cell, seed: int, updates: int, data_dir: str) -> None:
-    """``model``'s critics (and targets) re-fit by ``updates`` of MOPO's offline SAC steps, its actor and alpha held."""
+def refit_with_mopo(model: SAC, cell: Cell, seed: int, updates: int, data_dir: str, hold_actor: bool = True) -> None:
+    """
+    ``model`` trained further by ``updates`` of MOPO's offline SAC steps on MOPO's model env: its critics (and
+    targets) only, the actor and alpha held (``hold_actor``), or all of it, as MOPO's offline stage continued.
+    """
     layout = Layout(cell.layout.root, data_dir, cell.layout.preset)
     dataset = load_dataset(layout.dataset_path(cell.env_id, cell.kind), env_id=cell.env_id)
     job = Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed)
@@ -77,22 +83,28 @@ def refit_critic(model: SAC, cell: Cell, seed: int, updates: int, data_dir: str)
     mopo.policy.load_state_dict(model.policy.state_dict())
     assert mopo.log_ent_coef is not None and model.log_ent_coef is not None
     mopo.log_ent_coef.data.copy_(model.log_ent_coef.data)
-    # SB3 resets the optimizers' learning rates every update: the held ones skip their steps instead.
-    for optimizer in (mopo.actor.optimizer, mopo.ent_coef_optimizer):
-        optimizer.step = lambda *args, **kwargs: None  # type: ignore[method-assign]
+    if hold_actor:
+        # SB3 resets the optimizers' learning rates every update: the held ones skip their steps instead.
+        for optimizer in (mopo.actor.optimizer, mopo.ent_coef_optimizer):
+            optimizer.step = lambda *args, **kwargs: None  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory() as log_dir:
         mopo.set_logger(configure(log_dir, ["csv"]))
         mopo.learn(updates * kwargs["rollout_batch_size"])
     model.critic.load_state_dict(mopo.critic.state_dict())
     model.critic_target.load_state_dict(mopo.critic_target.state_dict())
+    if not hold_actor:
+        model.actor.load_state_dict(mopo.actor.state_dict())
+        with th.no_grad():
+            model.log_ent_coef.copy_(mopo.log_ent_coef)
 
 
 def modify(model: SAC, modifier: str, seed: int, cell: Cell, data_dir: str | None) -> None:
     """Apply one ``@`` modifier to the offline SAC in place."""
-    if modifier.startswith("mopo_critic"):
+    if modifier.startswith(("mopo_critic", "mopo_sac")):
         if data_dir is None:
-            raise ValueError("mopo_critic<n> rolls out MOPO's model env from the dataset: pass --data-dir")
-        refit_critic(model, cell, seed, int(modifier[len("mopo_critic") :]), data_dir)
+            raise ValueError(f"{modifier} rolls out MOPO's model env from the dataset: pass --data-dir")
+        prefix = "mopo_critic" if modifier.startswith("mopo_critic") else "mopo_sac"
+        refit_with_mopo(model, cell, seed, int(modifier[len(prefix) :]), data_dir, hold_actor=prefix == "mopo_critic")
     elif modifier.startswith("alpha"):
         assert model.log_ent_coef is not None, "alpha<x> sets a tuned temperature: the start has a fixed one"
         with th.no_grad():
@@ -103,7 +115,26 @@ def modify(model: SAC, modifier: str, seed: int, cell: Cell, data_dir: str | Non
         model.critic.load_state_dict(fresh.critic.state_dict())
         model.critic_target.load_state_dict(fresh.critic.state_dict())
     else:
-        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic or mopo_critic<n>")
+        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic, mopo_critic<n> or mopo_sac<n>")
+
+
+def fine_tune(
+    model: SAC, cell: Cell, seed: int, task: str, timesteps: int, eval_freq: int, episodes: int
+) -> list[dict[str, Any]]:
+    """
+    ``model`` fine-tuned by MOPO + MBPO's online learner on ``task``'s env for ``timesteps`` real steps, with the
+    cell's ensemble of ``seed`` and the job's settings; its evaluation records (``online_steps``,
+    ``normalized_score``, ...), every ``eval_freq`` steps over ``episodes`` deterministic episodes.
+    """
+    job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, task)
+    task_env = cell.task_env_id(task)
+    ensemble = ProbabilisticEnsemble.load(cell.layout.ensemble_path(cell.env_id, cell.kind, seed), device="cpu")
+    learner = make_online_learner(
+        "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, cell.layout.preset),
+        offline=(model, ensemble), seed=seed, device="cpu",
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory() as log_dir:
+        return learn_online(learner, task_env, cell.env_id, timesteps, eval_freq, episodes, log_dir, seed=seed)
 
 
 def main() -> None:
@@ -114,17 +145,14 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=10000, help="real steps of each fine-tuning run")
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=5, help="deterministic episodes per evaluation")
-    parser.add_argument("--data-dir", help="folder of the ready datasets (mopo_critic<n> only)")
+    parser.add_argument("--data-dir", help="folder of the ready datasets (mopo_critic<n> and mopo_sac<n> only)")
     args = parser.parse_args()
     th.set_num_threads(1)
     cell = parse_cell(args)
-    task_env = cell.task_env_id(args.task)
     csv_path = os.path.splitext(args.out)[0] + ".csv"
     rows = pd.read_csv(csv_path).to_dict("records") if os.path.exists(csv_path) else []
     done = {(row["start"], row["seed"]) for row in rows}
     for seed in args.seeds:
-        job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, args.task)
-        ensemble_path = cell.layout.ensemble_path(cell.env_id, cell.kind, seed)
         for start in args.starts:
             if (start, seed) in done:
                 continue
@@ -132,15 +160,7 @@ def main() -> None:
             model = load_start(cell, seed, name)
             for modifier in modifiers:
                 modify(model, modifier, seed, cell, args.data_dir)
-            ensemble = ProbabilisticEnsemble.load(ensemble_path, device="cpu")
-            learner = make_online_learner(
-                "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, args.preset),
-                offline=(model, ensemble), seed=seed, device="cpu",
-            )  # fmt: skip
-            with tempfile.TemporaryDirectory() as log_dir:
-                records = learn_online(
-                    learner, task_env, cell.env_id, args.timesteps, args.eval_freq, args.episodes, log_dir, seed=seed
-                )
+            records = fine_tune(model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes)
             for record in records:
                 rows.append({"start": start, "seed": seed, "online_steps": record["online_steps"],
                              "normalized_score": record["normalized_score"]})  # fmt: skip
