@@ -2,7 +2,8 @@
 What an offline start is at the switch, for the starts of ``bench_online_swap.py`` (``mopo``, ``hip3:<name>``): the
 policy's log-std at a reset state, its mean return per stochastic and per deterministic episode, and its critic's
 value of the first state (``Q(s0)``, the twin minimum at the deterministic action) against the episode's real
-discounted return ``G0``, on the cell's task and on its novel variant.
+discounted return ``G0``, and what those deterministic episodes do (their length and how far the body's root moves
+forward, metres), on the cell's task and on its novel variant.
 
 Reads a benchmark run's artifacts (no training). Episodes seeded from 100 (return) and 200 (Q against G).
 
@@ -26,23 +27,29 @@ from stable_baselines3.common.monitor import Monitor
 import sb3_hip3.envs  # noqa: F401  (registers the novel ids)
 
 
-def value_against_return(model: SAC, env: gym.Env, n_episodes: int, gamma: float) -> tuple[float, float]:
-    """Mean ``Q(s0, mu(s0))`` and mean real discounted return from s0 over deterministic episodes."""
-    values, returns = [], []
+def value_against_return(model: SAC, env: gym.Env, n_episodes: int, gamma: float) -> tuple[float, float, float, float]:
+    """
+    Over deterministic episodes from s0: the mean ``Q(s0, mu(s0))``, the mean real discounted return, the mean
+    episode length (steps) and the mean forward displacement of the body's root (``qpos[0]``, metres).
+    """
+    values, returns, lengths, displacements = [], [], [], []
     for episode in range(n_episodes):
         obs, _ = env.reset(seed=200 + episode)
         first, rewards, done = obs, [], False
+        start = float(env.unwrapped.data.qpos[0])
         while not done:
             action, _ = model.predict(obs, deterministic=True)
             obs, reward, terminated, truncated, _ = env.step(action)
             rewards.append(float(reward))
             done = terminated or truncated
         returns.append(float(np.sum(np.asarray(rewards) * gamma ** np.arange(len(rewards)))))
+        lengths.append(len(rewards))
+        displacements.append(float(env.unwrapped.data.qpos[0]) - start)
         with th.no_grad():
             state, _ = model.policy.obs_to_tensor(first)
             action = model.actor(state, deterministic=True)
             values.append(float(th.min(*model.critic(state, action)).item()))
-    return float(np.mean(values)), float(np.mean(returns))
+    return float(np.mean(values)), float(np.mean(returns)), float(np.mean(lengths)), float(np.mean(displacements))
 
 
 def main() -> None:
@@ -57,8 +64,9 @@ def main() -> None:
     lines = [
         *markdown_head(title, __doc__),
         "",
-        "| seed | start | task | log-std at a reset state | stochastic return | deterministic return | Q(s0) | G0 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| seed | start | task | log-std at a reset state | stochastic return | deterministic return | Q(s0) | G0 "
+        "| episode length | forward displacement (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in args.seeds:
         for start in args.starts:
@@ -73,11 +81,11 @@ def main() -> None:
                     env.reset(seed=100)
                     mean_return, _ = evaluate_policy(model, env, args.episodes, deterministic=deterministic)
                     scores.append(float(mean_return))
-                value, discounted = value_against_return(model, env, min(args.episodes, 3), model.gamma)
+                value, discounted, length, displacement = value_against_return(model, env, min(args.episodes, 3), model.gamma)
                 log_stds = ", ".join(f"{x:.2f}" for x in log_std[0].tolist())
                 lines.append(
                     f"| {seed} | {start} | {task} | {log_stds} | {scores[0]:.0f} | {scores[1]:.0f} | {value:.1f} | "
-                    f"{discounted:.1f} |"
+                    f"{discounted:.1f} | {length:.0f} | {displacement:.2f} |"
                 )
     write_table(lines, args.out, append=False)
 
