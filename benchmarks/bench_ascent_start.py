@@ -6,9 +6,9 @@ learner (``bench_online_swap.fine_tune``), next to the pool's own snapshot (a va
 In the ascent stage MGDA's min-norm weights on ``(grad G_r, grad G_u)`` shrink as the gradients conflict, while SAC's
 entropy bonus keeps weight one (``MOSAIC``'s ``ascent_scale``): on midi Hopper medium-replay ``abs(w_r) + abs(w_u)`` is
 ~0.001-0.04 from a few thousand updates on, and the temperature falls with it (0.0004 in MOSAIC's reward-range
-units). Against the critic the actor so follows an effective temperature ``alpha / w_r`` times the reward range, two
-orders of magnitude above the ``alpha`` it hands over (``MOSAIC.to_sac``), and online SAC, which climbs ``Q_r`` at
-weight one, starts from a policy that is not its critic's. MOPO's actor, trained by SAC at weight one, is
+units). Against its critics the actor so follows an effective temperature of about ``alpha / (abs(w_r) + abs(w_u))``
+times the reward range, 40-60 times the ``alpha`` it hands over (``MOSAIC.to_sac``), and online SAC, which climbs
+``Q_r`` at weight one, starts from a policy that is not its critic's. MOPO's actor, trained by SAC at weight one, is
 (``bench_online_swap.py``). ``ascent_scale="unit"`` steps at the correction stage's strength.
 
 Per variant and seed: the job's last ``--window`` logged blocks (ascent share, mean ``abs(w_r) + abs(w_u)``, temperature
