@@ -80,26 +80,33 @@ def action_pull(model: MOSAIC, observations: th.Tensor, ensemble: ProbabilisticE
     }
 
 
+def job_ascent_weights(job_dir: str) -> dict[str, float]:
+    """
+    One reference-vector job's logged blocks, their share in the ascent stage and there the median
+    ``|w_r| + |w_u|``, the median MGDA weight on Psi, and the last block's Psi and alpha (MOSAIC's reward-range units).
+    """
+    log = read_job_log(os.path.join(job_dir, "logs")).dropna(subset=["train/stage"])
+    # A block's row holds means over its updates: stage 1 only when every update was in the ascent stage.
+    ascent = log[log["train/stage"] == 1.0]
+    totals = (ascent["train/weight_r"].abs() + ascent["train/weight_u"].abs()).to_numpy()
+    return {
+        "blocks_logged": len(log),
+        "ascent_share": len(ascent) / max(len(log), 1),
+        "ascent_weight": float(np.median(totals)) if len(totals) else float("nan"),
+        "beta_psi": float(ascent["train/beta_psi"].median()) if len(ascent) else float("nan"),
+        "psi_last": float(log["train/psi"].iloc[-1]),
+        "alpha_last": float(log["train/ent_coef"].iloc[-1]),
+    }
+
+
 def ascent_weight_rows(pool_dir: str) -> list[dict[str, float | str]]:
-    """
-    Per reference vector of a HiP3 pool's offline jobs: its logged blocks, their share in the ascent stage and there
-    the median ``|w_r| + |w_u|``, the median MGDA weight on Psi, and the last block's Psi and alpha.
-    """
+    """:func:`job_ascent_weights` per reference vector of a HiP3 pool's offline jobs, with its name and v1."""
     rows: list[dict[str, float | str]] = []
     for job_dir in sorted(glob.glob(os.path.join(pool_dir, "offline", "ref*"))):
         with open(os.path.join(job_dir, "job.json")) as file:
             job = json.load(file)
-        log = read_job_log(os.path.join(job_dir, "logs")).dropna(subset=["train/stage"])
-        # A block's row holds means over its updates: stage 1 only when every update was in the ascent stage.
-        ascent = log[log["train/stage"] == 1.0]
-        totals = (ascent["train/weight_r"].abs() + ascent["train/weight_u"].abs()).to_numpy()
-        rows.append({
-            "reference": os.path.basename(job_dir), "v1": float(job["reference_vector"][0]), "blocks_logged": len(log),
-            "ascent_share": len(ascent) / max(len(log), 1),
-            "ascent_weight": float(np.median(totals)) if len(totals) else float("nan"),
-            "beta_psi": float(ascent["train/beta_psi"].median()) if len(ascent) else float("nan"),
-            "psi_last": float(log["train/psi"].iloc[-1]), "alpha_last": float(log["train/ent_coef"].iloc[-1]),
-        })  # fmt: skip
+        reference = {"reference": os.path.basename(job_dir), "v1": float(job["reference_vector"][0])}
+        rows.append({**reference, **job_ascent_weights(job_dir)})
     return rows
 
 

@@ -5,15 +5,18 @@ learner (``bench_online_swap.fine_tune``), next to the pool's own snapshot (a va
 
 In the ascent stage MGDA's min-norm weights on ``(grad G_r, grad G_u)`` shrink as the gradients conflict, while SAC's
 entropy bonus keeps weight one (``MOSAIC``'s ``ascent_scale``): on midi Hopper medium-replay ``abs(w_r) + abs(w_u)`` is
-~0.001-0.04 from a few thousand updates on, and the temperature falls with it (0.0004 in MOSAIC's reward-range
-units). Against its critics the actor so follows an effective temperature of about ``alpha / (abs(w_r) + abs(w_u))``
-times the reward range, 40-60 times the ``alpha`` it hands over (``MOSAIC.to_sac``), and online SAC, which climbs
-``Q_r`` at weight one, starts from a policy that is not its critic's. MOPO's actor, trained by SAC at weight one, is
-(``bench_online_swap.py``). ``ascent_scale="unit"`` steps at the correction stage's strength.
+~0.01 (median over the ascent blocks), and the temperature falls with it (to 0.0002-0.0004 in MOSAIC's
+reward-range units). Against its critics the actor so follows an effective temperature of about
+``alpha / (abs(w_r) + abs(w_u))`` times the reward range, 60-90 times the ``alpha`` it hands over
+(``MOSAIC.to_sac``), and online SAC, which climbs ``Q_r`` at weight one, starts from a policy that is not its
+critic's. MOPO's actor, trained by SAC at weight one, is (``bench_online_swap.py``). ``ascent_scale="unit"`` steps
+at the correction stage's strength.
 
-Per variant and seed: the job's last ``--window`` logged blocks (ascent share, mean ``abs(w_r) + abs(w_u)``, temperature
-in reward-range units), the snapshot's temperature in reward units as handed over, then its normalized score on
-the ``--task`` env at each evaluation of the fine-tuning (step 0: before any update). Jobs resume in ``--work``.
+Per variant and seed: the job's ascent weights as ``bench_action_gradient.py`` reads them (the share of its blocks in
+the ascent stage, there the median ``abs(w_r) + abs(w_u)``, the last block's alpha in reward-range units), the
+temperature the actor was so trained at against its critics (``alpha x reward range / weight``), the snapshot's
+temperature in reward units as handed over, then its normalized score on the ``--task`` env at each evaluation of
+the fine-tuning (step 0: before any update). Jobs resume in ``--work``.
 
     python benchmarks/bench_ascent_start.py --results benchmarks/results --preset midi --cell hopper-medium-replay \\
         --seeds 0 --job ref2 --snapshot ref2-plus-0 --variants "built=dict()" "unit=dict(ascent_scale='unit')" \\
@@ -24,14 +27,14 @@ import argparse
 import json
 import os
 
-import numpy as np
 import pandas as pd
 import torch as th
+from bench_action_gradient import job_ascent_weights
 from bench_critic_ascent import write_table
 from bench_online_swap import fine_tune
 from pool_artifacts import add_cell_arguments, markdown_head, parse_cell
 
-from sb3_hip3.hip3.offline import ReferenceVectorJob, read_job_log, run_reference_vector_job
+from sb3_hip3.hip3.offline import ReferenceVectorJob, run_reference_vector_job
 from sb3_hip3.hyperparameters import parse_kwargs
 from sb3_hip3.mosaic import MOSAIC
 
@@ -63,7 +66,6 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=10000)
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=5)
-    parser.add_argument("--window", type=int, default=10, help="last logged blocks summarized")
     parser.add_argument("--work", required=True, help="folder of the rerun jobs (they resume there)")
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -84,23 +86,24 @@ def main() -> None:
             work_dir = os.path.join(args.work, f"seed{seed}", name, args.job) if overrides else recorded_dir
             job = variant_job(recorded_dir, work_dir, overrides)
             records = {record["name"]: record for record in run_reference_vector_job(job)}
-            log = read_job_log(os.path.join(job.job_dir, "logs")).tail(args.window)
+            weights = job_ascent_weights(job.job_dir)
             mosaic = MOSAIC.load(records[args.snapshot]["path"], device="cpu")
-            handed_alpha = float(th.exp(mosaic.log_ent_coef.detach()).item()) * mosaic.reward_scale()
+            reward_scale = mosaic.reward_scale()
             summary = {
                 "variant": name,
                 "seed": seed,
-                "ascent share": float(log["train/stage"].mean()),
-                "abs(w_r) + abs(w_u)": float(np.mean(np.abs(log["train/weight_r"]) + np.abs(log["train/weight_u"]))),
-                "alpha (reward-range units)": float(log["train/ent_coef"].mean()),
-                "alpha handed over": handed_alpha,
+                "ascent share": weights["ascent_share"],
+                "ascent weight": weights["ascent_weight"],
+                "alpha last": weights["alpha_last"],
+                "alpha x range / weight": weights["alpha_last"] * reward_scale / weights["ascent_weight"],
+                "alpha handed over": float(th.exp(mosaic.log_ent_coef.detach()).item()) * reward_scale,
             }
             records_online = fine_tune(mosaic.to_sac(), cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes)
             for record in records_online:
                 rows.append({**summary, **{key: record[key] for key in ("online_steps", "normalized_score")}})
             pd.DataFrame(rows).to_csv(csv_path, index=False)
     frame = pd.DataFrame(rows)
-    keys = ["variant", "seed", "ascent share", "abs(w_r) + abs(w_u)", "alpha (reward-range units)", "alpha handed over"]
+    keys = ["variant", "seed", "ascent share", "ascent weight", "alpha last", "alpha x range / weight", "alpha handed over"]
     table = frame.pivot_table(index=keys, columns="online_steps", values="normalized_score", sort=False)
     title = f"MOSAIC's ascent strength and the online start ({args.preset}, {args.cell}, {args.snapshot}, {args.task} task)"
     lines = [*markdown_head(title, __doc__), "", "Normalized score at each real step of the fine-tuning:", ""]
