@@ -15,8 +15,9 @@ fine-tune, or HiP3's online stage does not. The starts:
   critics (and targets) re-initialized, as a new SAC's, the actor kept; ``<start>@mopo_critic<n>``: with the critics
   re-fit as MOPO's offline stage fits its own, n SAC updates on MOPO's model env (reward ``r_hat - lambda u``, h and
   lambda MOPO's, rollouts acted by the start's policy), the actor and temperature held; ``<start>@mopo_sac<n>``: the
-  same n updates training the actor and temperature too (MOPO's offline stage continued from the start). Modifiers
-  apply in order.
+  same n updates training the actor and temperature too (MOPO's offline stage continued from the start);
+  ``<start>@held_alpha``: the online learner keeps the start's temperature instead of tuning it (wherever it is
+  named). The other modifiers apply in order.
 
 A HiP3 start that climbs here as MOPO's does says the copies are held back by HiP3's online stage; one that falls
 here too, by what the pool hands over. Each run is evaluated as the benchmark evaluates (the run's evaluation seed,
@@ -115,16 +116,25 @@ def modify(model: SAC, modifier: str, seed: int, cell: Cell, data_dir: str | Non
         model.critic.load_state_dict(fresh.critic.state_dict())
         model.critic_target.load_state_dict(fresh.critic.state_dict())
     else:
-        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic, mopo_critic<n> or mopo_sac<n>")
+        raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic, held_alpha, mopo_critic<n> or mopo_sac<n>")
 
 
 def fine_tune(
-    model: SAC, cell: Cell, seed: int, task: str, timesteps: int, eval_freq: int, episodes: int
+    model: SAC,
+    cell: Cell,
+    seed: int,
+    task: str,
+    timesteps: int,
+    eval_freq: int,
+    episodes: int,
+    held_alpha: bool = False,
 ) -> list[dict[str, Any]]:
     """
     ``model`` fine-tuned by MOPO + MBPO's online learner on ``task``'s env for ``timesteps`` real steps, with the
     cell's ensemble of ``seed`` and the job's settings; its evaluation records (``online_steps``,
     ``normalized_score``, ...), every ``eval_freq`` steps over ``episodes`` deterministic episodes.
+
+    :param held_alpha: keep the start's temperature through the run (the learner's entropy target then plays no part).
     """
     job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, task)
     task_env = cell.task_env_id(task)
@@ -133,6 +143,11 @@ def fine_tune(
         "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, cell.layout.preset),
         offline=(model, ensemble), seed=seed, device="cpu",
     )  # fmt: skip
+    if held_alpha:
+        assert learner.log_ent_coef is not None, "held_alpha holds a tuned temperature: the learner has a fixed one"
+        # SB3's SAC tunes its temperature only while it has an optimizer for it, and otherwise reads ent_coef_tensor.
+        learner.ent_coef_tensor = th.exp(learner.log_ent_coef.detach()).clone()
+        learner.ent_coef_optimizer = None
     with tempfile.TemporaryDirectory() as log_dir:
         return learn_online(learner, task_env, cell.env_id, timesteps, eval_freq, episodes, log_dir, seed=seed)
 
@@ -158,9 +173,13 @@ def main() -> None:
                 continue
             name, *modifiers = start.split("@")
             model = load_start(cell, seed, name)
+            held_alpha = "held_alpha" in modifiers
             for modifier in modifiers:
-                modify(model, modifier, seed, cell, args.data_dir)
-            records = fine_tune(model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes)
+                if modifier != "held_alpha":
+                    modify(model, modifier, seed, cell, args.data_dir)
+            records = fine_tune(
+                model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes, held_alpha=held_alpha
+            )
             for record in records:
                 rows.append({"start": start, "seed": seed, "online_steps": record["online_steps"],
                              "normalized_score": record["normalized_score"]})  # fmt: skip
