@@ -119,6 +119,50 @@ def modify(model: SAC, modifier: str, seed: int, cell: Cell, data_dir: str | Non
         raise ValueError(f"Unknown modifier {modifier!r}: alpha<x>, fresh_critic, held_alpha, mopo_critic<n> or mopo_sac<n>")
 
 
+def prepared_start(cell: Cell, seed: int, start: str, data_dir: str | None) -> tuple[SAC, bool]:
+    """
+    The offline SAC ``start`` names with its model modifiers applied, and whether it names ``@held_alpha`` (a
+    modifier of the online learner, :func:`swap_learner`'s).
+    """
+    name, *modifiers = start.split("@")
+    model = load_start(cell, seed, name)
+    for modifier in modifiers:
+        if modifier != "held_alpha":
+            modify(model, modifier, seed, cell, data_dir)
+    return model, "held_alpha" in modifiers
+
+
+def add_swap_arguments(parser: argparse.ArgumentParser, timesteps: int, eval_freq: int) -> None:
+    """The cell's arguments and ``--task``, ``--starts``, ``--timesteps``, ``--eval-freq`` and ``--data-dir``."""
+    add_cell_arguments(parser)
+    parser.add_argument("--task", choices=("same", "novel"), default="novel")
+    parser.add_argument("--starts", nargs="+", required=True)
+    parser.add_argument("--timesteps", type=int, default=timesteps, help="real steps of each fine-tuning run")
+    parser.add_argument("--eval-freq", type=int, default=eval_freq)
+    parser.add_argument("--data-dir", help="folder of the ready datasets (mopo_critic<n> and mopo_sac<n> only)")
+
+
+def swap_learner(model: SAC, cell: Cell, seed: int, task: str, held_alpha: bool = False) -> SAC:
+    """
+    MOPO + MBPO's online learner (``MBPO.from_offline``) started from ``model`` on ``task``'s env, with the cell's
+    ensemble of ``seed`` and the job's settings.
+
+    :param held_alpha: keep the start's temperature through the run (the learner's entropy target then plays no part).
+    """
+    job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, task)
+    ensemble = ProbabilisticEnsemble.load(cell.layout.ensemble_path(cell.env_id, cell.kind, seed), device="cpu")
+    learner = make_online_learner(
+        "mopo_mbpo", Monitor(gym.make(cell.task_env_id(task))), cell.env_id, online_learner_kwargs(job, cell.layout.preset),
+        offline=(model, ensemble), seed=seed, device="cpu",
+    )  # fmt: skip
+    if held_alpha:
+        assert learner.log_ent_coef is not None, "held_alpha holds a tuned temperature: the learner has a fixed one"
+        # SB3's SAC tunes its temperature only while it has an optimizer for it, and otherwise reads ent_coef_tensor.
+        learner.ent_coef_tensor = th.exp(learner.log_ent_coef.detach()).clone()
+        learner.ent_coef_optimizer = None
+    return learner
+
+
 def fine_tune(
     model: SAC,
     cell: Cell,
@@ -130,37 +174,19 @@ def fine_tune(
     held_alpha: bool = False,
 ) -> list[dict[str, Any]]:
     """
-    ``model`` fine-tuned by MOPO + MBPO's online learner on ``task``'s env for ``timesteps`` real steps, with the
-    cell's ensemble of ``seed`` and the job's settings; its evaluation records (``online_steps``,
-    ``normalized_score``, ...), every ``eval_freq`` steps over ``episodes`` deterministic episodes.
-
-    :param held_alpha: keep the start's temperature through the run (the learner's entropy target then plays no part).
+    ``model`` fine-tuned by :func:`swap_learner` for ``timesteps`` real steps; its evaluation records
+    (``online_steps``, ``normalized_score``, ...), every ``eval_freq`` steps over ``episodes`` deterministic episodes.
     """
-    job = Job("online", "mopo_mbpo", cell.env_id, cell.kind, seed, task)
+    learner = swap_learner(model, cell, seed, task, held_alpha)
     task_env = cell.task_env_id(task)
-    ensemble = ProbabilisticEnsemble.load(cell.layout.ensemble_path(cell.env_id, cell.kind, seed), device="cpu")
-    learner = make_online_learner(
-        "mopo_mbpo", Monitor(gym.make(task_env)), cell.env_id, online_learner_kwargs(job, cell.layout.preset),
-        offline=(model, ensemble), seed=seed, device="cpu",
-    )  # fmt: skip
-    if held_alpha:
-        assert learner.log_ent_coef is not None, "held_alpha holds a tuned temperature: the learner has a fixed one"
-        # SB3's SAC tunes its temperature only while it has an optimizer for it, and otherwise reads ent_coef_tensor.
-        learner.ent_coef_tensor = th.exp(learner.log_ent_coef.detach()).clone()
-        learner.ent_coef_optimizer = None
     with tempfile.TemporaryDirectory() as log_dir:
         return learn_online(learner, task_env, cell.env_id, timesteps, eval_freq, episodes, log_dir, seed=seed)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_cell_arguments(parser)
-    parser.add_argument("--task", choices=("same", "novel"), default="novel")
-    parser.add_argument("--starts", nargs="+", required=True)
-    parser.add_argument("--timesteps", type=int, default=10000, help="real steps of each fine-tuning run")
-    parser.add_argument("--eval-freq", type=int, default=1000)
+    add_swap_arguments(parser, timesteps=10000, eval_freq=1000)
     parser.add_argument("--episodes", type=int, default=5, help="deterministic episodes per evaluation")
-    parser.add_argument("--data-dir", help="folder of the ready datasets (mopo_critic<n> and mopo_sac<n> only)")
     args = parser.parse_args()
     th.set_num_threads(1)
     cell = parse_cell(args)
@@ -171,12 +197,7 @@ def main() -> None:
         for start in args.starts:
             if (start, seed) in done:
                 continue
-            name, *modifiers = start.split("@")
-            model = load_start(cell, seed, name)
-            held_alpha = "held_alpha" in modifiers
-            for modifier in modifiers:
-                if modifier != "held_alpha":
-                    modify(model, modifier, seed, cell, args.data_dir)
+            model, held_alpha = prepared_start(cell, seed, start, args.data_dir)
             records = fine_tune(
                 model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes, held_alpha=held_alpha
             )
