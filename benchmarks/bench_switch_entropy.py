@@ -42,8 +42,9 @@ def entropy(model: SAC, states: np.ndarray) -> float:
 
 def switch_states(model: SAC, cell: Cell, seed: int, task: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """
-    The states of 3 stochastic episodes of ``model`` on ``task``'s env, (n, obs_dim), and the last states of
-    ``horizon``-step rollouts of the cell's ensemble from each of them, acted by ``model``, (n, obs_dim).
+    The states of 3 stochastic episodes of ``model`` on ``task``'s env, (n, obs_dim), and the states at the last
+    step of ``horizon``-step rollouts of the cell's ensemble from each of them, acted by ``model``, (n, obs_dim) (a
+    rollout the model ends early starts again from another of the real states).
     """
     env = gym.make(cell.task_env_id(task))
     real = []
