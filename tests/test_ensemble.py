@@ -76,6 +76,34 @@ def test_predict_in_chunks_matches_one_pass(fitted_ensemble):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_batches_predicted_together_get_what_each_gets_alone(fitted_ensemble, deterministic):
+    """One network pass over several batches; each batch draws its elites and noise as it would alone, chunk by chunk."""
+    data = synthetic_transitions(150, seed=6)
+    bounds = [(0, 40), (40, 110), (110, 113), (113, 150)]
+    batches = [(data["observations"][lo:hi], data["actions"][lo:hi]) for lo, hi in bounds]
+    fitted_ensemble.predict_batch_size = 32  # chunks that straddle the batches
+    try:
+        together = fitted_ensemble.predict_together(
+            [(obs, actions, th.Generator().manual_seed(i)) for i, (obs, actions) in enumerate(batches)], deterministic
+        )
+        alone = [
+            fitted_ensemble.predict(obs, actions, deterministic, generator=th.Generator().manual_seed(i))
+            for i, (obs, actions) in enumerate(batches)
+        ]
+    finally:
+        fitted_ensemble.predict_batch_size = 16384
+    for got, want in zip(together, alone):
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    if not deterministic:
+        # The same rows with another batch's generator are other samples.
+        other = fitted_ensemble.predict(*batches[1], generator=th.Generator().manual_seed(0))
+        assert not np.allclose(other[0], together[1][0])
+    with pytest.raises(ValueError, match="predict expects"):
+        fitted_ensemble.predict_together([(data["observations"][:5], data["actions"][:4], None)])
+
+
 def test_continued_training_adapts_to_new_data_and_keeps_normalizer():
     ensemble = small_ensemble(seed=5)
     ensemble.fit(synthetic_transitions(1000, seed=5), max_epochs=30)

@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 import torch as th
-from conftest import make_mosaic
+from conftest import make_mosaic, synthetic_transitions
 
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, step_model_envs
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
@@ -107,6 +108,45 @@ def test_learn_saves_each_learner_as_a_mosaic_that_acts_and_trains_on(tmp_path):
     # Back in a lockstep after training alone: the Adam states the learners hold are what it starts from.
     LockstepMOSAIC(learners).learn(100, reset_num_timesteps=False)
     assert all(learner.num_timesteps == 700 for learner in learners)
+
+
+def test_batched_rollouts_collect_the_steps_of_learner_by_learner_rollouts(fitted_ensemble):
+    """One actor pass and one model pass per step for all learners; the same draws, so the same transitions."""
+    start_states = synthetic_transitions(100, seed=3)["observations"]
+    joint_steps = []
+
+    def counted_step(envs, actions):
+        joint_steps.append(len(envs))
+        return step_model_envs(envs, actions)
+
+    runs = []
+    for step_envs in (None, counted_step):
+        learners = [
+            MOSAIC(
+                "MlpPolicy",
+                ModelEnvVecEnv(fitted_ensemble, start_states, env_id=None, horizon=5, n_envs=8, seed=i),
+                reference_vector=vector,
+                learning_starts=40,
+                batch_size=32,
+                policy_kwargs={"net_arch": [32, 32]},
+                seed=i,
+                device="cpu",
+            )
+            for i, vector in enumerate(((0.9, 0.1), (0.1, 0.9)))
+        ]
+        LockstepMOSAIC(learners, step_envs=step_envs).learn(8 * 25)
+        runs.append(learners)
+    # Five warm-up steps of random actions each learner takes alone, then twenty steps together.
+    assert joint_steps == [2] * 20
+    for alone, together in zip(*runs):
+        assert together.num_timesteps == alone.num_timesteps == 200
+        for name in ("observations", "actions", "rewards", "next_observations", "dones", "uncertainties"):
+            np.testing.assert_allclose(
+                getattr(together.replay_buffer, name)[:25], getattr(alone.replay_buffer, name)[:25], atol=1e-5, err_msg=name
+            )
+        assert_same_state(together, alone, atol=1e-5)
+        # SB3's own action sampling is back on the learner.
+        assert "_sample_action" not in vars(together)
 
 
 def test_learners_that_cannot_share_a_network_are_refused():

@@ -4,7 +4,8 @@ from conftest import ACTION_DIM, OBS_DIM, REWARD_DIRECTION, synthetic_transition
 from stable_baselines3 import SAC
 from stable_baselines3.common.vec_env import VecMonitor
 
-from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
+from sb3_hip3.dynamics.ensemble import copy_ensemble
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, step_model_envs
 
 
 @pytest.fixture
@@ -40,6 +41,60 @@ def test_horizon_truncation_auto_reset_and_infos(fitted_ensemble, start_states):
         else:
             assert not dones.any()
             assert not any("terminal_observation" in info for info in infos)
+
+
+def test_envs_of_one_model_step_together_as_each_steps_alone(fitted_ensemble, start_states):
+    """Each env keeps its own elites, noise, horizons and resets; only the network pass is shared."""
+
+    def terminate_if_first_coordinate_positive(obs, actions, next_obs):
+        return next_obs[:, 0] > 0.5
+
+    def envs():
+        return [
+            ModelEnvVecEnv(fitted_ensemble, start_states, horizon=2, n_envs=3, seed=0),
+            ModelEnvVecEnv(fitted_ensemble, start_states, horizon=5, n_envs=7, seed=1),
+            ModelEnvVecEnv(
+                fitted_ensemble, start_states, horizon=4, n_envs=2, seed=2, termination_fn=terminate_if_first_coordinate_positive
+            ),
+        ]
+
+    together, alone = envs(), envs()
+    for env in together + alone:
+        env.reset()
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(8):
+        actions = [random_actions(env.num_envs, rng) for env in together]
+        steps = step_model_envs(together, actions)
+        for env, env_actions, (obs, rewards, dones, infos) in zip(alone, actions, steps):
+            want_obs, want_rewards, want_dones, want_infos = env.step(env_actions)
+            np.testing.assert_allclose(obs, want_obs, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(rewards, want_rewards, rtol=1e-6, atol=1e-6)
+            np.testing.assert_array_equal(dones, want_dones)
+            for info, want in zip(infos, want_infos):
+                assert info.keys() == want.keys()
+                assert info["uncertainty"] == pytest.approx(want["uncertainty"], rel=1e-4, abs=1e-7)
+                if "terminal_observation" in want:
+                    np.testing.assert_allclose(info["terminal_observation"], want["terminal_observation"], atol=1e-6)
+                    ends += 1
+    assert ends > 0
+
+
+def test_stepping_together_refuses_envs_it_cannot_step_as_one(fitted_ensemble, start_states):
+    env = ModelEnvVecEnv(fitted_ensemble, start_states, n_envs=2, seed=0)
+    other_model = ModelEnvVecEnv(copy_ensemble(fitted_ensemble), start_states, n_envs=2, seed=1)
+    evaluation = ModelEnvVecEnv(fitted_ensemble, start_states, n_envs=2, seed=1, deterministic=True)
+    actions = np.zeros((2, ACTION_DIM), dtype=np.float32)
+    with pytest.raises(ValueError, match="one ensemble object"):
+        step_model_envs([env, other_model], [actions, actions])
+    with pytest.raises(ValueError, match="all stochastic or all deterministic"):
+        step_model_envs([env, evaluation], [actions, actions])
+    with pytest.raises(ValueError, match="same env twice"):
+        step_model_envs([env, env], [actions, actions])
+    with pytest.raises(ValueError, match="1 action arrays for 2 envs"):
+        step_model_envs([env, evaluation], [actions])
+    with pytest.raises(TypeError, match="VecMonitor"):
+        step_model_envs([VecMonitor(env)], [actions])
 
 
 def test_termination_function_ends_episodes_as_terminated(fitted_ensemble, start_states):

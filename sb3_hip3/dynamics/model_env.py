@@ -154,15 +154,23 @@ class ModelEnvVecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self) -> VecEnvStepReturn:
+        obs, actions = self._pending_step()
+        prediction = self.ensemble.predict(obs, actions, deterministic=self.deterministic, generator=self._generator)
+        return self._finish_step(obs, actions, *prediction)
+
+    def _pending_step(self) -> tuple[np.ndarray, np.ndarray]:
+        """The step ``step_async`` asked for: the current observations and the actions, clipped to the action space."""
         if self._actions is None:
             raise RuntimeError("step_wait() called without step_async()")
-        obs = self._obs
         low, high = self.action_space.low, self.action_space.high
         actions = np.clip(np.asarray(self._actions, dtype=np.float32).reshape(self.num_envs, -1), low, high)
         self._actions = None
-        next_obs, rewards, uncertainty = self.ensemble.predict(
-            obs, actions, deterministic=self.deterministic, generator=self._generator
-        )
+        return self._obs, actions
+
+    def _finish_step(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, uncertainty: np.ndarray
+    ) -> VecEnvStepReturn:
+        """The step's rewards, terminations, time limits and auto-resets from the ensemble's prediction."""
         if self.reward_fn is not None:
             rewards = np.asarray(self.reward_fn(obs, actions, next_obs, rewards, uncertainty), dtype=np.float32)
 
@@ -209,6 +217,45 @@ class ModelEnvVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+def step_model_envs(envs: Sequence[VecEnv], actions: Sequence[np.ndarray]) -> list[VecEnvStepReturn]:
+    """
+    Step several model envs of one ensemble at once: one pass of its network over all their rollouts.
+
+    Each env draws its elites, model noise and new start states from its own random streams, as its own ``step``
+    would, so its step is the one it would take alone (up to the rounding of the larger matrix products). Several
+    learners rolling out in one model (HiP3's reference vectors trained in lockstep) pay for about one large batch
+    instead of many small ones.
+
+    :param envs: ``ModelEnvVecEnv``s, all stepping through the same :class:`ProbabilisticEnsemble` object, all
+        stochastic or all deterministic.
+    :param actions: per env, its actions (n_envs_i, action_dim).
+    :return: per env, what its ``step(actions[i])`` returns: ``(obs, rewards, dones, infos)``.
+    :raises TypeError: for an env that is not a ``ModelEnvVecEnv``.
+    :raises ValueError: for envs of different ensembles or determinism, an env given twice, or not one action array
+        per env.
+    """
+    if len(envs) != len(actions):
+        raise ValueError(f"{len(actions)} action arrays for {len(envs)} envs")
+    model_envs = [env for env in envs if isinstance(env, ModelEnvVecEnv)]
+    if len(model_envs) < len(envs):
+        raise TypeError(f"step_model_envs steps ModelEnvVecEnvs, got {sorted({type(env).__name__ for env in envs})}")
+    if len({id(env) for env in model_envs}) < len(model_envs):
+        raise ValueError("step_model_envs got the same env twice: each env takes one step")
+    if any(env.ensemble is not model_envs[0].ensemble for env in model_envs):
+        raise ValueError("step_model_envs steps envs of one ensemble object; these envs hold different ones")
+    if len({env.deterministic for env in model_envs}) > 1:
+        raise ValueError("step_model_envs steps envs that are all stochastic or all deterministic")
+    pending = []
+    for env, env_actions in zip(model_envs, actions):
+        env.step_async(env_actions)
+        pending.append(env._pending_step())
+    predictions = model_envs[0].ensemble.predict_together(
+        [(obs, env_actions, env._generator) for env, (obs, env_actions) in zip(model_envs, pending)],
+        model_envs[0].deterministic,
+    )
+    return [env._finish_step(*step, *prediction) for env, step, prediction in zip(model_envs, pending, predictions)]
 
 
 @dataclass(frozen=True)

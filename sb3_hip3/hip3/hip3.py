@@ -307,8 +307,10 @@ class HiP3:
         whole pool (``benchmarks/results/pool_noise.md``). Needs ``pool_trainer="process"``.
     :param pool_trainer: how the reference-vector jobs train: ``"process"``, each MOSAIC alone (in its own process
         with ``n_jobs > 1``, or as a Ray task); ``"batched"``, all of them in this process, in lockstep, as one
-        batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads): each vector
-        keeps its own env, buffer, stage, temperature and optimizer state, and its snapshots are the same MOSAIC zips.
+        batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads), their
+        model rollouts stepping through the one world model together
+        (:func:`~sb3_hip3.dynamics.model_env.step_model_envs`): each vector keeps its own env, buffer, stage,
+        temperature and optimizer state, and its snapshots are the same MOSAIC zips.
         The same algorithm either way, not the same random draws (so not the same pool bit for bit).
     :param critic_init: where each reference vector's critics start: ``"zero"`` (Alg. 2, SB3's initialization:
         outputs about 0) or ``"data"``, at the data's mean discounted returns ``(H mean r, H mean u_hat)`` over the

@@ -33,7 +33,7 @@ from stable_baselines3.common.logger import Logger, make_output_format
 from sb3_hip3.common.behaviour_cloning import behaviour_clone
 from sb3_hip3.common.io import save_atomically, write_text_atomically
 from sb3_hip3.dynamics.ensemble import ProbabilisticEnsemble
-from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn
+from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, RewardFn, step_model_envs
 from sb3_hip3.dynamics.rollouts import model_rollout_objectives
 from sb3_hip3.mosaic import MOSAIC
 from sb3_hip3.mosaic.lockstep import LockstepMOSAIC
@@ -205,7 +205,10 @@ def run_reference_vector_jobs_in_lockstep(
     try:
         ahead = max(progress["blocks_done"] for progress in progresses)
         if ahead < len(jobs[0].plan()):
-            runs = [_OpenJob(job, progress) for job, progress in zip(jobs, progresses)]
+            # One world model for every job's envs: their rollouts step through it together.
+            paths = {job.ensemble_path for job in jobs}
+            ensembles = {path: ProbabilisticEnsemble.load(path, device=jobs[0].device) for path in paths}
+            runs = [_OpenJob(job, progress, ensembles[job.ensemble_path]) for job, progress in zip(jobs, progresses)]
             for run, progress in zip(runs, progresses):
                 for block in range(progress["blocks_done"], ahead):
                     run.train_block_alone(block)
@@ -214,7 +217,10 @@ def run_reference_vector_jobs_in_lockstep(
             for block in range(ahead, len(jobs[0].plan())):
                 for run in runs:
                     run.start_block(block)
-                LockstepMOSAIC([run.model for run in runs]).learn(runs[0].block_timesteps, reset_num_timesteps=False)  # type: ignore[misc]
+                envs = [run.model.env for run in runs]
+                one_model = all(isinstance(env, ModelEnvVecEnv) and env.ensemble is runs[0].ensemble for env in envs)
+                lockstep = LockstepMOSAIC([run.model for run in runs], step_envs=step_model_envs if one_model else None)  # type: ignore[misc]
+                lockstep.learn(runs[0].block_timesteps, reset_num_timesteps=False)
                 for run in runs:
                     run.finish_block(block)
                 if on_block is not None:
@@ -230,14 +236,19 @@ class _OpenJob:
 
     :param job: the job.
     :param progress: its progress (:func:`read_progress`), updated in place as blocks finish.
+    :param ensemble: the job's world model, already loaded (jobs in lockstep share one); ``None``: load it.
     """
 
-    def __init__(self, job: ReferenceVectorJob, progress: dict[str, Any]) -> None:
+    def __init__(
+        self, job: ReferenceVectorJob, progress: dict[str, Any], ensemble: ProbabilisticEnsemble | None = None
+    ) -> None:
         self.job, self.progress = job, progress
         os.makedirs(os.path.join(job.job_dir, "snapshots"), exist_ok=True)
-        ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
+        if ensemble is None:
+            ensemble = ProbabilisticEnsemble.load(job.ensemble_path, device=job.device)
         start_states = np.load(job.start_states_path)
         seed = job.seed
+        self.ensemble = ensemble
         env = ModelEnvVecEnv(
             ensemble, start_states, env_id=job.env_id, horizon=job.rollout_length, n_envs=job.rollout_batch_size, seed=seed
         )

@@ -11,13 +11,18 @@ measured on 2 CPU cores, 0.75x the per-vector pool's time per learner update at 
 """
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.distributions import SquashedDiagGaussianDistribution
 from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN
 from torch import nn
 
@@ -26,6 +31,44 @@ from sb3_hip3.mosaic.mosaic import ASCENT, CORRECTION, MOSAIC, ascent_weights, c
 
 #: SB3's ``SquashedDiagGaussianDistribution`` epsilon in ``log(1 - tanh(x)^2 + eps)``.
 SQUASH_EPSILON = 1e-6
+
+#: ``step_envs(envs, actions) -> [env.step(actions[i]) for each env]``, computed together (for the learners' envs of
+#: one world model, :func:`sb3_hip3.dynamics.model_env.step_model_envs`).
+JointStep = Callable[[Sequence[VecEnv], Sequence[np.ndarray]], list[VecEnvStepReturn]]
+
+
+class _SteppedVecEnv(VecEnvWrapper):
+    """A learner's env for one step already taken: ``step(action)`` returns that step (SB3's loop stores it)."""
+
+    def __init__(self, venv: VecEnv, action: np.ndarray, step: VecEnvStepReturn) -> None:
+        super().__init__(venv)
+        self._action: np.ndarray | None = action
+        self._step = step
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._action is None or not np.array_equal(actions, self._action):
+            raise RuntimeError("the learner acted otherwise than the lockstep step it was given")
+        self._action = None
+
+    def step_wait(self) -> VecEnvStepReturn:
+        return self._step
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()
+
+
+@contextmanager
+def _acting_with(learner: MOSAIC, action: np.ndarray, buffer_action: np.ndarray) -> Iterator[None]:
+    """SB3's loop asks the learner for its next action (``_sample_action``): it gets the one the batched actor drew."""
+
+    def prepared(*args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+        return action, buffer_action
+
+    learner._sample_action = prepared  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        del learner._sample_action
 
 
 @dataclass
@@ -87,13 +130,23 @@ class LockstepMOSAIC:
     update interval, kappa and whether the temperature is learned; and they must stand at the same number of
     optimizer steps (all new, or all loaded from checkpoints of the same step). A clear error names what differs.
 
+    With ``step_envs`` the rollouts are batched too: every learner's action comes from one pass of the batched actor
+    and every env steps in one ``step_envs`` call (for envs of one world model, one pass of its network), after which
+    SB3's loop of each learner stores its step as always. This needs rollouts of one step (``train_freq=1``) without
+    action noise; before ``learning_starts`` (SB3's random actions) and otherwise each learner collects alone. The
+    random draws are those of the learner-by-learner rollouts, so both ways collect the same steps up to the
+    rounding of the batched products.
+
     :param learners: the MOSAIC models, each with its env (and its logger) set.
+    :param step_envs: steps several of the learners' envs at once (:data:`JointStep`); ``None``: each learner's
+        rollout steps its own env.
     """
 
-    def __init__(self, learners: Sequence[MOSAIC]) -> None:
+    def __init__(self, learners: Sequence[MOSAIC], step_envs: JointStep | None = None) -> None:
         if not learners:
             raise ValueError("LockstepMOSAIC needs at least one learner")
         self.learners = list(learners)
+        self.step_envs = step_envs
         self._check_compatible()
         first = self.learners[0]
         self.device = first.device
@@ -524,18 +577,25 @@ class LockstepMOSAIC:
             raise ValueError(f"lockstep learners must have as many steps left before learning_starts, got {sorted(warm_up)}")
         for callback in (callback for _, callback in setups):
             callback.on_training_start(locals(), globals())
+        together = self.step_envs is not None and all(
+            learner.train_freq.frequency == 1  # type: ignore[union-attr]
+            and learner.train_freq.unit == TrainFrequencyUnit.STEP  # type: ignore[union-attr]
+            and learner.action_noise is None
+            for learner in self.learners
+        )
         while any(learner.num_timesteps < total for learner, (total, _) in zip(self.learners, setups)):
             self.write_actors()
-            for learner, (_, callback) in zip(self.learners, setups):
-                learner.collect_rollouts(
-                    learner.env,  # type: ignore[arg-type]
-                    train_freq=learner.train_freq,  # type: ignore[arg-type]
-                    action_noise=learner.action_noise,
-                    callback=callback,
-                    learning_starts=learner.learning_starts,
-                    replay_buffer=learner.replay_buffer,  # type: ignore[arg-type]
-                    log_interval=log_interval,  # type: ignore[arg-type]
-                )
+            for learner, (_, callback), (env, acting) in zip(self.learners, setups, self._rollout_envs(together)):
+                with acting:
+                    learner.collect_rollouts(
+                        env,
+                        train_freq=learner.train_freq,  # type: ignore[arg-type]
+                        action_noise=learner.action_noise,
+                        callback=callback,
+                        learning_starts=learner.learning_starts,
+                        replay_buffer=learner.replay_buffer,  # type: ignore[arg-type]
+                        log_interval=log_interval,  # type: ignore[arg-type]
+                    )
             if all(0 < learner.num_timesteps and learner.learning_starts < learner.num_timesteps for learner in self.learners):
                 if first.gradient_steps > 0:
                     self.train(first.gradient_steps)
@@ -543,6 +603,42 @@ class LockstepMOSAIC:
         for _, callback in setups:
             callback.on_training_end()
         return self
+
+    def _rollout_envs(self, together: bool) -> list[tuple[VecEnv, AbstractContextManager[None]]]:
+        """
+        Per learner, the env its next one-step rollout steps and the context it acts in: when the rollouts are batched
+        (``together``, every learner past ``learning_starts``), its step already taken and the action that took it;
+        otherwise its own env, acting as SB3 acts.
+        """
+        if not together or any(learner.num_timesteps < learner.learning_starts for learner in self.learners):
+            return [(learner.env, nullcontext()) for learner in self.learners]  # type: ignore[misc]
+        actions = self._sample_actions()
+        assert self.step_envs is not None
+        steps = self.step_envs([learner.env for learner in self.learners], [action for action, _ in actions])  # type: ignore[misc]
+        return [
+            (_SteppedVecEnv(learner.env, action, step), _acting_with(learner, action, buffer_action))  # type: ignore[arg-type]
+            for learner, (action, buffer_action), step in zip(self.learners, actions, steps)
+        ]
+
+    @th.no_grad()
+    def _sample_actions(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """
+        Every learner's exploration action at its last observation from one pass of the batched actor: per learner
+        what SB3's ``_sample_action`` returns, the env action and the buffer's ``[-1, 1]`` action.
+        """
+        observations = th.stack(
+            [th.as_tensor(learner._last_obs, dtype=th.float32, device=self.device) for learner in self.learners]  # type: ignore[arg-type]
+        )
+        mean, log_std = self._actor_distribution(observations)
+        noise = th.stack([self._standard_normal(mean.shape[1:]) for _ in self.learners])
+        squashed = th.tanh(mean + noise * (th.ones_like(mean) * log_std.exp())).cpu().numpy()
+        actions = []
+        for learner, learner_actions in zip(self.learners, squashed):
+            # SB3's predict returns env-unit actions and _sample_action rescales them: the same round trip.
+            policy = learner.policy
+            buffer_action = policy.scale_action(policy.unscale_action(learner_actions))
+            actions.append((policy.unscale_action(buffer_action), buffer_action))
+        return actions
 
     # ------------------------------------------------------------------ back to the learners
 
