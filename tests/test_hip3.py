@@ -243,6 +243,23 @@ def test_batched_pool_trainer_builds_the_pool_in_lockstep(offline_hip3, tmp_path
     assert not np.allclose(actions[0], actions[1])
 
 
+def test_lockstep_groups_train_in_processes_of_their_own(tmp_path, hopper_dataset):
+    """n_jobs groups (vector i in group i mod n_jobs), one process each; a vector alone in its group trains as alone."""
+    settings = {**TINY_HIP3, "n_reference_vectors": 3, "n_offline_policies": 9}
+    grouped = HiP3("Hopper-v4", run_dir=str(tmp_path / "groups"), pool_trainer="batched", **{**settings, "n_jobs": 2})
+    alone = HiP3("Hopper-v4", run_dir=str(tmp_path / "alone"), **settings)
+    pools = [hip3.learn_offline(hopper_dataset).pool for hip3 in (grouped, alone)]
+    entries = [{entry.name: entry for entry in pool} for pool in pools]
+    assert entries[0].keys() == entries[1].keys() and len(entries[0]) == 6
+    for name, entry in entries[1].items():
+        assert entries[0][name].step == entry.step
+        if name.startswith("ref1-"):
+            np.testing.assert_allclose(entries[0][name].objectives, entry.objectives, rtol=1e-3)
+    # Vectors 0 and 2 trained in one lockstep, whose random draws are not those of either alone.
+    together = [name for name in entries[1] if not name.startswith("ref1-")]
+    assert not np.allclose([entries[0][n].objectives for n in together], [entries[1][n].objectives for n in together])
+
+
 def test_an_interrupted_lockstep_run_levels_its_jobs_and_resumes(offline_hip3, tmp_path, hopper_dataset, monkeypatch):
     run_dir = str(tmp_path / "run")
     finish = offline_module._OpenJob.finish_block
@@ -287,8 +304,6 @@ def test_offline_temperature_rate_is_checked(tmp_path):
 def test_pool_trainer_is_checked(tmp_path):
     with pytest.raises(ValueError, match="pool_trainer must be one of"):
         HiP3("Hopper-v4", run_dir=str(tmp_path), pool_trainer="threads")
-    with pytest.raises(ValueError, match="executor='process'"):
-        HiP3("Hopper-v4", run_dir=str(tmp_path), pool_trainer="batched", executor="ray")
 
 
 def test_reusing_a_run_dir_with_other_settings_is_refused(tmp_path, hopper_dataset):

@@ -140,9 +140,14 @@ def test_a_hip3_saved_with_the_ray_executor_loads_without_ray(ray, tmp_path, mon
 
 
 @pytest.mark.slow
-def test_hip3_builds_the_same_pool_on_ray_as_in_processes(local_ray, tmp_path):
+@pytest.mark.parametrize("pool_trainer", ["process", "batched"])
+def test_hip3_builds_the_same_pool_on_ray_as_in_processes(local_ray, tmp_path, pool_trainer):
+    """Each task (a vector's job, or a lockstep group of jobs) computes on a Ray worker what it computes in a process."""
     dataset = as_offline_dataset(hopper_random_transitions(2000, seed=0))
-    settings = {**TINY_HIP3, "n_jobs": 2}
+    settings = {**TINY_HIP3, "n_jobs": 2, "pool_trainer": pool_trainer}
+    if pool_trainer == "batched":
+        # Groups (0, 2) and (1,): one group of two vectors in lockstep.
+        settings.update(n_reference_vectors=3, n_offline_policies=9)
     pools = {}
     for executor in ("process", "ray"):
         hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path / executor), executor=executor, **settings)

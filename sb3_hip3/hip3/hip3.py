@@ -9,7 +9,8 @@ import pickle
 import tempfile
 import zipfile
 from collections.abc import Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, wait
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -156,7 +157,7 @@ def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: i
         raise ValueError("topk_finalists is a second stage of the real rollouts' selection: needs topk_method='online'")
 
 
-def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, executor: str, critic_init: str) -> None:
+def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, critic_init: str) -> None:
     """A clear error for each setting of how the reference vectors train that is out of range or cannot combine."""
     if critic_init not in CRITIC_INITS:
         raise ValueError(f"critic_init must be one of {CRITIC_INITS}, got {critic_init!r}")
@@ -168,8 +169,6 @@ def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer:
         raise ValueError(f"snapshot_averaging is the average's rate per actor step, in [0, 1]: got {snapshot_averaging}")
     if snapshot_averaging > 0 and pool_trainer == "batched":
         raise ValueError("snapshot_averaging follows each vector's own actor steps: use pool_trainer='process'")
-    if pool_trainer == "batched" and executor != "process":
-        raise ValueError("pool_trainer='batched' trains every reference vector in this process: use executor='process'")
 
 
 class HiP3:
@@ -201,11 +200,12 @@ class HiP3:
         folder made at the first write (a HiP3 only built or loaded leaves none). Reusing a folder resumes the run it
         holds.
     :param n_jobs: processes for the reference-vector jobs (default: one per reference vector, at most the cores);
-        1 runs them in this process. With ``executor="ray"``: the CPUs of the local Ray instance started when this
-        process is not connected to Ray yet.
-    :param executor: where the reference-vector jobs run: ``"process"``, local spawn processes; ``"ray"``, one Ray task
-        of one CPU each (and a 1 / n_reference_vectors GPU share on CUDA) on the Ray this process is connected to,
-        else the cluster ``RAY_ADDRESS`` names, else a local instance; the run folder must be one every node sees.
+        1 runs them in this process; with ``pool_trainer="batched"``, the number of lockstep groups. With
+        ``executor="ray"``: the CPUs of the local Ray instance started when this process is not connected to Ray yet.
+    :param executor: where the reference-vector jobs run: ``"process"``, local spawn processes; ``"ray"``, Ray tasks
+        (a job or a lockstep group each) of one CPU each, and a 1 / tasks GPU share on CUDA, on the Ray this process
+        is connected to, else the cluster ``RAY_ADDRESS`` names, else a local instance; the run folder must be one
+        every node sees.
         The pool is the same either way for the same seed.
     :param kappa: temperature of ``u_hat = exp(-u / kappa)``; ``"auto"`` (default) sets it after the model fit so that
         the median u_hat on the dataset is 0.5 (:func:`~sb3_hip3.common.uncertainty.auto_kappa`), whatever the
@@ -306,11 +306,14 @@ class HiP3:
         weights. Not in the paper: one vector's snapshots a block apart differ in real return about as much as the
         whole pool (``benchmarks/results/pool_noise.md``). Needs ``pool_trainer="process"``.
     :param pool_trainer: how the reference-vector jobs train: ``"process"``, each MOSAIC alone (in its own process
-        with ``n_jobs > 1``, or as a Ray task); ``"batched"``, all of them in this process, in lockstep, as one
-        batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`, with ``n_jobs`` torch threads), their
+        with ``n_jobs > 1``, or as a Ray task); ``"batched"``, in ``n_jobs`` lockstep groups (vector i in group
+        ``i mod n_jobs``), each group one batched network (:class:`~sb3_hip3.mosaic.lockstep.LockstepMOSAIC`) in a
+        process of its own (or a Ray task; with ``n_jobs=1`` this process), one torch thread each, its vectors'
         model rollouts stepping through the one world model together
         (:func:`~sb3_hip3.dynamics.model_env.step_model_envs`): each vector keeps its own env, buffer, stage,
-        temperature and optimizer state, and its snapshots are the same MOSAIC zips.
+        temperature and optimizer state, and its snapshots are the same MOSAIC zips. Groups in processes rather than
+        one group on several threads: the small batched products of these networks do not spread over threads
+        (``benchmarks/results/pool.md``).
         The same algorithm either way, not the same random draws (so not the same pool bit for bit).
     :param critic_init: where each reference vector's critics start: ``"zero"`` (Alg. 2, SB3's initialization:
         outputs about 0) or ``"data"``, at the data's mean discounted returns ``(H mean r, H mean u_hat)`` over the
@@ -428,7 +431,7 @@ class HiP3:
         if deployment_choice != "bandit" and not keep_pool_policies:
             raise ValueError(f"deployment_choice={deployment_choice!r} ranks kept pool policies: needs keep_pool_policies")
         check_executor(executor)
-        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, executor, critic_init)
+        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, critic_init)
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -713,8 +716,8 @@ class HiP3:
 
     def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
         """
-        Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, as Ray tasks with ``executor="ray"``, with
-        a progress bar over blocks.
+        Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, as Ray tasks with ``executor="ray"``
+        (each a job, or with ``pool_trainer="batched"`` a lockstep group of jobs), with a progress bar over blocks.
         """
         total_blocks = sum(len(job.plan()) for job in jobs)
         bar = tqdm(total=total_blocks, desc="offline blocks", unit="block", disable=not progress_bar)
@@ -723,37 +726,45 @@ class HiP3:
             return sum(read_progress(job.job_dir)["blocks_done"] for job in jobs)
 
         bar.update(blocks_done())
-        if self.pool_trainer == "batched":
-            records = run_reference_vector_jobs_in_lockstep(
-                jobs, n_threads=self.n_jobs, on_block=lambda: bar.update(blocks_done() - bar.n)
-            )
+        in_this_process = self.n_jobs == 1 and self.executor == "process"
+        if self.pool_trainer == "batched" and in_this_process:
+            records = run_reference_vector_jobs_in_lockstep(jobs, on_block=lambda: bar.update(blocks_done() - bar.n))
             bar.close()
             return records
-        if self.n_jobs == 1 and self.executor == "process":
+        if in_this_process:
             records = []
             for job in jobs:
                 records += run_reference_vector_job(job)
                 bar.update(blocks_done() - bar.n)
             bar.close()
             return records
-        with self._job_executor(len(jobs)) as executor:
-            futures: dict[Future, int] = {executor.submit(run_reference_vector_job, job): job.index for job in jobs}
+        if self.pool_trainer == "batched":
+            groups = [jobs[first :: self.n_jobs] for first in range(min(self.n_jobs, len(jobs)))]
+            calls = [partial(run_reference_vector_jobs_in_lockstep, group) for group in groups]
+        else:
+            calls = [partial(run_reference_vector_job, job) for job in jobs]
+        with self._job_executor(len(calls)) as executor:
+            futures = [executor.submit(call) for call in calls]
             pending = set(futures)
             while pending:
                 _, pending = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
                 bar.update(blocks_done() - bar.n)
-            results = {futures[future]: future.result() for future in futures}
+            records = [record for future in futures for record in future.result()]
         bar.close()
-        return [record for index in sorted(results) for record in results[index]]
+        # Job by job (a stable sort keeps each job's snapshots in their order), as the jobs run in this process.
+        return sorted(records, key=lambda record: record["index"])
 
     @contextlib.contextmanager
-    def _job_executor(self, n_vector_jobs: int) -> Iterator[Executor]:
-        """The executor of ``n_vector_jobs`` reference-vector jobs (see ``executor``); a Ray it started stops after."""
+    def _job_executor(self, n_tasks: int) -> Iterator[Executor]:
+        """
+        The executor of ``n_tasks`` tasks, each a reference-vector job or a lockstep group (see ``executor``); a Ray it
+        started stops after.
+        """
         if self.executor == "process":
             with process_executor(self.n_jobs) as executor:
                 yield executor
             return
-        num_gpus = 1.0 / n_vector_jobs if get_device(self.device).type == "cuda" else 0.0
+        num_gpus = 1.0 / n_tasks if get_device(self.device).type == "cuda" else 0.0
         address = os.environ.get("RAY_ADDRESS", "local")
         with ray_executor(address, self.n_jobs, os.path.abspath(self.run_dir), num_gpus=num_gpus) as executor:
             yield executor
