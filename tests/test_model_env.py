@@ -46,16 +46,14 @@ def test_horizon_truncation_auto_reset_and_infos(fitted_ensemble, start_states):
 def test_envs_of_one_model_step_together_as_each_steps_alone(fitted_ensemble, start_states):
     """Each env keeps its own elites, noise, horizons and resets; only the network pass is shared."""
 
-    def terminate_if_first_coordinate_positive(obs, actions, next_obs):
+    def terminate_if_positive(obs, actions, next_obs):
         return next_obs[:, 0] > 0.5
 
     def envs():
         return [
             ModelEnvVecEnv(fitted_ensemble, start_states, horizon=2, n_envs=3, seed=0),
             ModelEnvVecEnv(fitted_ensemble, start_states, horizon=5, n_envs=7, seed=1),
-            ModelEnvVecEnv(
-                fitted_ensemble, start_states, horizon=4, n_envs=2, seed=2, termination_fn=terminate_if_first_coordinate_positive
-            ),
+            ModelEnvVecEnv(fitted_ensemble, start_states, horizon=4, n_envs=2, seed=2, termination_fn=terminate_if_positive),
         ]
 
     together, alone = envs(), envs()
