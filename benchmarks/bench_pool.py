@@ -1,7 +1,7 @@
 """
 HiP3's offline stage built both ways: every reference vector its own MOSAIC (``pool_trainer="process"``, one spawn
-process per vector up to ``n_jobs``) or all of them in lockstep as one batched network (``pool_trainer="batched"``,
-one process of ``n_jobs`` torch threads), on 1 and 2 cores, at each hidden-layer width. The whole stage is timed:
+process per vector up to ``n_jobs``) or in lockstep as batched networks (``pool_trainer="batched"``, ``n_jobs``
+lockstep groups, one process each), on 1 and 2 cores, at each hidden-layer width. The whole stage is timed:
 model rollouts, gradient updates, snapshots and their model-rollout scores, checkpoints.
 
     python benchmarks/bench_pool.py --units 128 256 --cores 1 2 --out benchmarks/results/pool.md
@@ -105,7 +105,8 @@ def main() -> None:
         *rows,
         "",
         "Per-vector: `n_jobs` = cores spawn processes of one torch thread each (with 1 core, the vectors one after the "
-        "other in this process). Lockstep: this process alone, with `cores` torch threads.",
+        "other in this process). Lockstep: `n_jobs` = cores lockstep groups (vector i in group i mod n_jobs), each in a "
+        "spawn process of one torch thread (with 1 core, one lockstep of all vectors in this process).",
         "",
     ]
     if args.out:

@@ -2,11 +2,13 @@
 Several MOSAIC learners trained in lockstep: one batched network for all their actors, one for all their critics.
 
 Each learner stays a :class:`~sb3_hip3.mosaic.MOSAIC` with its own env, replay buffer, reference vector, stage,
-temperature, objective scale, logger and optimizer state: SB3 collects its rollouts and saves it as always. Only the
+temperature, objective scale, logger and optimizer state: SB3 collects its rollouts and saves it as always. The
 gradient step is shared: the learners' weights live, while they train, stacked on a leading learner axis, and one
-forward and backward pass updates them all. The fixed cost of an update (Python, autograd and optimizer calls) is paid
-once for n learners and the products run as batched matrix products; the products themselves cost what they cost:
-measured on 2 CPU cores, 0.75x the per-vector pool's time per learner update at 128 units, 0.86-0.98x at 256
+forward and backward pass updates them all. Given ``step_envs``, so are the rollouts' action sampling and env step.
+The fixed cost of an update (Python, autograd and optimizer calls, small model passes) is paid once for n learners
+and the products run as batched matrix products; the products themselves cost what they cost: HiP3's pool of 5
+vectors on this project's 2-core machines takes 0.70x the per-vector pool's time on one core at 128 units, 0.86x on
+two (two lockstep groups against two per-vector processes), and 0.96-1.00x at 256 units
 (``benchmarks/results/pool.md``).
 """
 
