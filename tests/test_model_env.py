@@ -93,6 +93,7 @@ def test_stepping_together_refuses_envs_it_cannot_step_as_one(fitted_ensemble, s
         step_model_envs([env, evaluation], [actions])
     with pytest.raises(TypeError, match="VecMonitor"):
         step_model_envs([VecMonitor(env)], [actions])
+    assert step_model_envs([], []) == []
 
 
 def test_termination_function_ends_episodes_as_terminated(fitted_ensemble, start_states):

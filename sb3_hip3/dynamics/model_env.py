@@ -238,6 +238,8 @@ def step_model_envs(envs: Sequence[VecEnv], actions: Sequence[np.ndarray]) -> li
     """
     if len(envs) != len(actions):
         raise ValueError(f"{len(actions)} action arrays for {len(envs)} envs")
+    if not envs:
+        return []
     model_envs = [env for env in envs if isinstance(env, ModelEnvVecEnv)]
     if len(model_envs) < len(envs):
         raise TypeError(f"step_model_envs steps ModelEnvVecEnvs, got {sorted({type(env).__name__ for env in envs})}")
