@@ -433,8 +433,8 @@ class ProbabilisticEnsemble:
 
         Each batch draws its elites and noise from its own generator, in the order and amounts :meth:`predict` draws
         them for that batch alone, so a batch's prediction is the one it would get alone up to the rounding of the
-        larger matrix products. Many small batches (the rollouts of several learners) cost about one large one: on
-        one CPU thread the network's pass over 250 rows takes 0.56x the time of five passes over 50.
+        larger matrix products. Many small batches (the rollouts of several learners) pay the network's fixed cost
+        of a pass once.
 
         :param batches: per batch, ``(obs (n_b, obs_dim), actions (n_b, action_dim), generator or None)``.
         :param deterministic: as in :meth:`predict`, for every batch.
