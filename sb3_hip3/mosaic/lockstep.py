@@ -631,9 +631,7 @@ class LockstepMOSAIC:
         observations = th.stack(
             [th.as_tensor(learner._last_obs, dtype=th.float32, device=self.device) for learner in self.learners]  # type: ignore[arg-type]
         )
-        mean, log_std = self._actor_distribution(observations)
-        noise = th.stack([self._standard_normal(mean.shape[1:]) for _ in self.learners])
-        squashed = th.tanh(mean + noise * (th.ones_like(mean) * log_std.exp())).cpu().numpy()
+        squashed = self._action_log_prob(observations)[0].cpu().numpy()
         actions = []
         for learner, learner_actions in zip(self.learners, squashed):
             # SB3's predict returns env-unit actions and _sample_action rescales them: the same round trip.
