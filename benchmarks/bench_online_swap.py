@@ -11,6 +11,8 @@ fine-tune, or HiP3's online stage does not. The starts:
   ``r_hat - lambda u`` and temperature).
 - ``hip3:<name>``: the HiP3 pool policy ``<name>`` as the fine-tuned copies start: its actor, its ``Q_r`` pair and its
   temperature in reward units (``MOSAIC.to_sac``).
+- ``new``: a freshly initialized policy of MOPO's architecture (the job's seed) at SAC's initial temperature for
+  MOPO's ``ent_coef``; ``new@mopo_sac<n>`` is MOPO's offline stage cut to n updates.
 - ``<start>@alpha<x>``: that start with its temperature set to x (reward units); ``<start>@fresh_critic``: with the
   critics (and targets) re-initialized, as a new SAC's, the actor kept; ``<start>@mopo_critic<n>``: with the critics
   re-fit as MOPO's offline stage fits its own, n SAC updates on MOPO's model env (reward ``r_hat - lambda u``, h and
@@ -34,6 +36,7 @@ import tempfile
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
@@ -56,13 +59,25 @@ def load_start(cell: Cell, seed: int, start: str) -> SAC:
     if start == "mopo":
         path = cell.layout.offline_dir(Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed))
         return MOPO.load(os.path.join(path, "mopo.zip"), device="cpu")
+    if start == "new":
+        path = cell.layout.offline_dir(Job("offline", "mopo_mbpo", cell.env_id, cell.kind, seed))
+        model = MOPO.load(os.path.join(path, "mopo.zip"), device="cpu")
+        th.manual_seed(seed)
+        fresh = type(model.policy)(model.observation_space, model.action_space, model.lr_schedule, **model.policy_kwargs)
+        model.policy.load_state_dict(fresh.state_dict())
+        assert model.log_ent_coef is not None and isinstance(model.ent_coef, str), "new starts MOPO's tuned temperature"
+        # SB3's tuned temperature starts at 1, or at x for "auto_x".
+        initial = float(model.ent_coef.split("_")[1]) if "_" in model.ent_coef else 1.0
+        with th.no_grad():
+            model.log_ent_coef.fill_(float(np.log(initial)))
+        return model
     if start.startswith("hip3:"):
         name = start[len("hip3:") :]
         entries = {entry.name: entry for entry in cell.pool(seed)}
         if name not in entries:
             raise ValueError(f"No pool policy {name!r} in seed {seed}'s pool: {sorted(entries)}")
         return entries[name].load_model("cpu", HiP3.pool_algorithm).to_sac()
-    raise ValueError(f"Unknown start {start!r}: 'mopo' or 'hip3:<pool policy name>'")
+    raise ValueError(f"Unknown start {start!r}: 'mopo', 'new' or 'hip3:<pool policy name>'")
 
 
 def refit_with_mopo(model: SAC, cell: Cell, seed: int, updates: int, data_dir: str, hold_actor: bool = True) -> None:
