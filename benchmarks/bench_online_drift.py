@@ -27,7 +27,6 @@ not know those states; one that barely moves, by one that does.
 """
 
 import argparse
-import os
 import tempfile
 
 import gymnasium as gym
@@ -35,7 +34,7 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
-from bench_online_swap import prepared_start, swap_learner
+from bench_online_swap import prepared_start, resumed_runs, swap_learner
 from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
@@ -146,14 +145,7 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     cell = parse_cell(args)
-    csv_path = os.path.splitext(args.out)[0] + ".csv"
-    rows = pd.read_csv(csv_path).to_dict("records") if os.path.exists(csv_path) else []
-    done = {(row["start"], row["seed"]) for row in rows}
-    for seed in args.seeds:
-        for start in args.starts:
-            if (start, seed) not in done:
-                rows.extend(probe_start(cell, seed, start, args))
-                pd.DataFrame(rows).to_csv(csv_path, index=False)
+    rows = resumed_runs(args.out, args.seeds, args.starts, lambda seed, start: probe_start(cell, seed, start, args))
     frame = pd.DataFrame(rows)
     frame = frame[frame["start"].isin(args.starts) & frame["seed"].isin(args.seeds)]
     title = f"Where the first online updates move an offline start ({args.preset}, {args.cell}, {args.task} task)"

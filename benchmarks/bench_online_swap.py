@@ -33,6 +33,7 @@ deterministic episodes of the task env) every ``--eval-freq`` real steps.
 import argparse
 import os
 import tempfile
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -198,6 +199,24 @@ def fine_tune(
         return learn_online(learner, task_env, cell.env_id, timesteps, eval_freq, episodes, log_dir, seed=seed)
 
 
+def resumed_runs(
+    out: str, seeds: Sequence[int], starts: Sequence[str], run: Callable[[int, str], list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """
+    The rows of ``run(seed, start)`` for every seed and start, kept in the csv next to ``out``: pairs already there
+    are not run again, and the csv is rewritten after each run, so a stopped script resumes where it stopped.
+    """
+    csv_path = os.path.splitext(out)[0] + ".csv"
+    rows = pd.read_csv(csv_path).to_dict("records") if os.path.exists(csv_path) else []
+    done = {(row["start"], row["seed"]) for row in rows}
+    for seed in seeds:
+        for start in starts:
+            if (start, seed) not in done:
+                rows.extend(run(seed, start))
+                pd.DataFrame(rows).to_csv(csv_path, index=False)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_swap_arguments(parser, timesteps=10000, eval_freq=1000)
@@ -205,21 +224,14 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     cell = parse_cell(args)
-    csv_path = os.path.splitext(args.out)[0] + ".csv"
-    rows = pd.read_csv(csv_path).to_dict("records") if os.path.exists(csv_path) else []
-    done = {(row["start"], row["seed"]) for row in rows}
-    for seed in args.seeds:
-        for start in args.starts:
-            if (start, seed) in done:
-                continue
-            model, held_alpha = prepared_start(cell, seed, start, args.data_dir)
-            records = fine_tune(
-                model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes, held_alpha=held_alpha
-            )
-            for record in records:
-                rows.append({"start": start, "seed": seed, "online_steps": record["online_steps"],
-                             "normalized_score": record["normalized_score"]})  # fmt: skip
-            pd.DataFrame(rows).to_csv(csv_path, index=False)
+
+    def run(seed: int, start: str) -> list[dict[str, Any]]:
+        model, held_alpha = prepared_start(cell, seed, start, args.data_dir)
+        records = fine_tune(model, cell, seed, args.task, args.timesteps, args.eval_freq, args.episodes, held_alpha=held_alpha)
+        return [{"start": start, "seed": seed, "online_steps": record["online_steps"],
+                 "normalized_score": record["normalized_score"]} for record in records]  # fmt: skip
+
+    rows = resumed_runs(args.out, args.seeds, args.starts, run)
     table = pd.DataFrame(rows).pivot_table(index="start", columns="online_steps", values="normalized_score", aggfunc="mean")
     seeds = pd.DataFrame(rows).groupby("start")["seed"].nunique()
     title = f"Offline starts fine-tuned by MOPO + MBPO's online learner ({args.preset}, {args.cell}, {args.task} task)"
