@@ -126,6 +126,17 @@ def make_mosaic(reference_vector=(0.5, 0.5), **kwargs):
     return MOSAIC("MlpPolicy", OneStepTradeoffEnv(), reference_vector=reference_vector, **kwargs)
 
 
+def model_env_mosaic(ensemble: ProbabilisticEnsemble, **kwargs):
+    """A MOSAIC on 5-step rollouts of the synthetic system's model ``ensemble`` (episodes that bootstrap), seed 0."""
+    from sb3_hip3.dynamics.model_env import ModelEnvVecEnv
+    from sb3_hip3.mosaic import MOSAIC
+
+    start_states = synthetic_transitions(100, seed=3)["observations"]
+    env = ModelEnvVecEnv(ensemble, start_states, env_id=None, horizon=5, n_envs=8, seed=0)
+    kwargs = {"learning_starts": 40, "batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}, "seed": 0, **kwargs}
+    return MOSAIC("MlpPolicy", env, device="cpu", **kwargs)
+
+
 TINY_HIP3 = {
     "n_reference_vectors": 2,
     "n_global_blocks": 2,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 import torch as th
-from conftest import make_mosaic, synthetic_transitions
+from conftest import make_mosaic, model_env_mosaic, synthetic_transitions
 
 from sb3_hip3.dynamics.model_env import ModelEnvVecEnv, step_model_envs
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
@@ -54,6 +54,35 @@ def test_a_learner_alone_steps_as_mosaic_does(kwargs):
     assert_same_state(lockstep, alone)
     assert lockstep._n_updates == alone._n_updates
     assert lockstep.logger.name_to_value["train/stage"] == pytest.approx(alone.logger.name_to_value["train/stage"])
+
+
+def test_a_learner_alone_clips_its_targets_as_mosaic_does(fitted_ensemble):
+    """Bounded targets on episodes that bootstrap, with a target pair far above the bounds, so that every value clips."""
+    models = []
+    for _ in range(2):
+        model = model_env_mosaic(fitted_ensemble, gamma=0.99, bounded_targets=True).learn(200)
+        with th.no_grad():
+            for network in model.critic_u_target.q_networks:
+                network[-1].bias.fill_(1e4)
+        models.append(model)
+    alone, lockstep = models
+    np.random.seed(3)
+    th.manual_seed(3)
+    alone.train(gradient_steps=30, batch_size=32)
+    np.random.seed(3)
+    th.manual_seed(3)
+    trainer = LockstepMOSAIC([lockstep])
+    trainer.train(30)
+    trainer.write_to_learners()
+    assert_same_state(lockstep, alone, atol=1e-5)
+    for key in ("train/clipped_r", "train/clipped_u", "train/critic_u_loss"):
+        assert lockstep.logger.name_to_value[key] == pytest.approx(alone.logger.name_to_value[key], rel=1e-5), key
+    assert alone.logger.name_to_value["train/clipped_u"] > 0.5
+
+
+def test_lockstep_learners_must_share_bounded_targets():
+    with pytest.raises(ValueError, match="bounded_targets"):
+        LockstepMOSAIC([make_mosaic(), make_mosaic(bounded_targets=True)])
 
 
 @pytest.mark.parametrize("ascent_gram", ["parameters", "actions"])

@@ -3,9 +3,10 @@ import os
 import numpy as np
 import pytest
 import torch as th
-from conftest import make_mosaic
+from conftest import make_mosaic, model_env_mosaic
 from stable_baselines3.common.utils import polyak_update as sb3_polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv
+from torch.nn import functional as F
 
 from sb3_hip3.envs.tradeoff import OneStepTradeoffEnv
 from sb3_hip3.mosaic import MOSAIC
@@ -178,14 +179,14 @@ def test_both_critic_pairs_in_one_backward_pass_step_as_two_passes_would():
     data = fused.replay_buffer.sample(64)
     with th.no_grad():
         next_actions, _ = fused.actor.action_log_prob(data.next_observations)
-    fused._critics_step(data, next_actions)
+    fused._critics_step(data, next_actions, {"critic_loss": [], "critic_u_loss": []})
     # As SAC steps its one pair: a backward pass and an optimizer step per pair, one pair after the other.
     utilities = th.exp(-data.uncertainties / separate.kappa)
     for critic, target, rewards in (
         (separate.critic, separate.critic_target, data.rewards),
         (separate.critic_u, separate.critic_u_target, utilities),
     ):
-        loss = separate._critic_loss(critic, target, rewards, data, next_actions)
+        loss, _ = separate._critic_loss(critic, target, rewards, data, next_actions)
         critic.optimizer.zero_grad()
         loss.backward()
         critic.optimizer.step()
@@ -428,3 +429,58 @@ def test_temperature_learning_rate_holds_through_updates_and_load(tmp_path):
     assert drift(loaded, 100, reset_num_timesteps=False) >= 0.5 * 100 * 0.01
     with pytest.raises(ValueError, match="ent_coef_learning_rate must be positive"):
         make_mosaic(ent_coef_learning_rate=0.0)
+
+
+def test_target_value_bounds_are_the_returns_the_buffers_signals_allow(fitted_ensemble):
+    model = model_env_mosaic(fitted_ensemble, gamma=0.9, kappa=0.5).learn(200)
+    buffer = model.replay_buffer
+    rewards, uncertainties = buffer.rewards[: buffer.pos], buffer.uncertainties[: buffer.pos]
+    (r_low, r_high), (u_low, u_high) = model.target_value_bounds()
+    assert r_low == pytest.approx(min(0.0, rewards.min()) / 0.1)
+    assert r_high == pytest.approx(max(0.0, rewards.max()) / 0.1)
+    assert u_low == 0.0
+    assert u_high == pytest.approx(np.exp(-uncertainties.min() / 0.5) / 0.1)
+
+
+def test_bounded_targets_clip_a_runaway_critic_to_what_a_policy_can_earn(fitted_ensemble):
+    model = model_env_mosaic(fitted_ensemble, gamma=0.9, bounded_targets=True).learn(200)
+    # A target pair far above any attainable return, as a diverged critic is.
+    with th.no_grad():
+        for network in model.critic_target.q_networks:
+            network[-1].bias.fill_(1e6)
+    data = model.replay_buffer.sample(32)
+    assert (data.dones < 1).any()
+    with th.no_grad():
+        next_actions, _ = model.actor.action_log_prob(data.next_observations)
+    (_, r_high), _ = model.target_value_bounds()
+    loss, clipped = model._critic_loss(model.critic, model.critic_target, data.rewards, data, next_actions, (-1e9, r_high))
+    assert clipped == 1.0
+    target = data.rewards + (1 - data.dones) * 0.9 * r_high
+    with th.no_grad():
+        expected = 0.5 * sum(F.mse_loss(q, target) for q in model.critic(data.observations, data.actions))
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    # Without the bounds the same critic regresses on the runaway value.
+    unbounded, none_clipped = model._critic_loss(model.critic, model.critic_target, data.rewards, data, next_actions)
+    assert none_clipped == 0.0 and unbounded.item() > 1e3 * loss.item()
+
+
+def test_bounded_targets_keep_critics_that_diverge_unbounded_within_the_attainable_returns(fitted_ensemble):
+    """
+    At gamma 0.99 and a fast target (tau 0.1) the plain critics bootstrap past anything a policy can earn: Q_u above
+    1 / (1 - gamma), though u_hat <= 1. The bounded ones end inside their bounds, on the same data and draws.
+    """
+    values, bounds = {}, {}
+    for bounded in (False, True):
+        model = model_env_mosaic(
+            fitted_ensemble, gamma=0.99, tau=0.1, learning_rate=3e-3, gradient_steps=4, bounded_targets=bounded
+        )
+        model.learn(8 * 125, log_interval=None)
+        observations = th.as_tensor(model.replay_buffer.observations[:100, 0], device=model.device)
+        with th.no_grad():
+            actions = model.actor(observations, deterministic=True)
+            values[bounded] = [float(th.cat(c(observations, actions), dim=1).mean()) for c in (model.critic, model.critic_u)]
+        bounds[bounded] = model.target_value_bounds()
+    assert values[False][1] > 1.5 * bounds[False][1][1]
+    for value, (low, high) in zip(values[True], bounds[True]):
+        assert low <= value <= high
+    assert 0.0 < model.logger.name_to_value["train/clipped_u"] < 1.0

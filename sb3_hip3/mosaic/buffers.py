@@ -27,7 +27,8 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
 
     SB3's ``rewards`` stay the env reward r_hat, so every wrapper and logger keeps working; the uncertainty u is
     stored raw (not as exp(-u / kappa)) so that kappa remains a property of the learner, not of the data. The buffer
-    also tracks the smallest and largest reward it has seen, which MOSAIC uses as reward bounds when none are given.
+    also tracks the smallest and largest reward and the smallest uncertainty it has seen (:meth:`signal_ranges`), the
+    bounds of what any policy can earn on its transitions.
 
     :param uncertainty_key: the info key that carries the uncertainty (``ModelEnvVecEnv`` writes ``"uncertainty"``).
     Other parameters are ``ReplayBuffer``'s; ``optimize_memory_usage`` is not supported.
@@ -59,6 +60,7 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
         self.uncertainties = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
         self.reward_min = np.inf
         self.reward_max = -np.inf
+        self.uncertainty_min = np.inf
 
     def add(
         self,
@@ -79,7 +81,20 @@ class MultiObjectiveReplayBuffer(ReplayBuffer):
         self.uncertainties[self.pos] = np.asarray(uncertainty, dtype=np.float32)
         self.reward_min = min(self.reward_min, float(np.min(reward)))
         self.reward_max = max(self.reward_max, float(np.max(reward)))
+        self.uncertainty_min = min(self.uncertainty_min, float(np.min(self.uncertainties[self.pos])))
         super().add(obs, next_obs, action, reward, done, infos)
+
+    def signal_ranges(self, env: VecNormalize | None = None) -> tuple[float, float, float]:
+        """
+        ``(reward_min, reward_max, uncertainty_min)`` over every transition added so far (also those since
+        overwritten), the rewards on the scale :meth:`sample` returns them with ``env``.
+
+        :raises ValueError: if nothing has been added yet.
+        """
+        if not np.isfinite(self.uncertainty_min):
+            raise ValueError("The replay buffer is empty: it has no reward or uncertainty range yet")
+        low, high = self._normalize_reward(np.array([self.reward_min, self.reward_max], dtype=np.float32), env)
+        return float(low), float(high), self.uncertainty_min
 
     def _get_samples(  # type: ignore[override]
         self, batch_inds: np.ndarray, env: VecNormalize | None = None

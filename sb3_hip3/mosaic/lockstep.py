@@ -196,7 +196,7 @@ class LockstepMOSAIC:
             if learner.n_steps != 1 or policy.critic.n_critics != 2 or learner.critic_u.n_critics != 2:
                 raise ValueError(f"learner {i}: lockstep training needs 1-step returns and twin critics")
             shared = ("batch_size", "gamma", "tau", "target_update_interval", "kappa", "device", "learning_rate",
-                      "ent_coef_learning_rate")  # fmt: skip
+                      "ent_coef_learning_rate", "bounded_targets")  # fmt: skip
             for name in shared:
                 if getattr(learner, name) != getattr(first, name):
                     raise ValueError(
@@ -454,15 +454,30 @@ class LockstepMOSAIC:
     def _critics_step(
         self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor, logs: list[dict[str, list[float]]]
     ) -> None:
-        """Every learner's four critics, one TD step (Alg. 2 lines 8-11), one backward pass."""
-        gamma = self.learners[0].gamma
-        discounts = data.discounts if data.discounts is not None else gamma
-        utilities = th.exp(-data.uncertainties / self.learners[0].kappa)
+        """
+        Every learner's four critics, one TD step (Alg. 2 lines 8-11), one backward pass; with ``bounded_targets``
+        each learner's next-state values clipped to its own :meth:`MOSAIC.target_value_bounds`.
+        """
+        first = self.learners[0]
+        discounts = data.discounts if data.discounts is not None else first.gamma
+        utilities = th.exp(-data.uncertainties / first.kappa)
         with th.no_grad():
             next_q = self._q_values(self.critic_targets, data.next_observations, next_actions)
             not_done = (1 - data.dones) * discounts
-            target_r = data.rewards + not_done * th.min(next_q[:, 0], next_q[:, 1])
-            target_u = utilities + not_done * th.min(next_q[:, 2], next_q[:, 3])
+            next_r, next_u = th.min(next_q[:, 0], next_q[:, 1]), th.min(next_q[:, 2], next_q[:, 3])
+            if first.bounded_targets:
+                # (n, 2 pairs, 2 ends), broadcast over each learner's batch.
+                bounds = th.tensor([learner.target_value_bounds() for learner in self.learners], device=self.device)
+                clipped_r = next_r.clamp(bounds[:, 0, 0, None, None], bounds[:, 0, 1, None, None])
+                clipped_u = next_u.clamp(bounds[:, 1, 0, None, None], bounds[:, 1, 1, None, None])
+                pairs = ((clipped_r, next_r), (clipped_u, next_u))
+                shares = [(clipped != value).float().mean(dim=(1, 2)) for clipped, value in pairs]
+                for log, (share_r, share_u) in zip(logs, th.stack(shares, dim=1).tolist()):
+                    log.setdefault("clipped_r", []).append(share_r)
+                    log.setdefault("clipped_u", []).append(share_u)
+                next_r, next_u = clipped_r, clipped_u
+            target_r = data.rewards + not_done * next_r
+            target_u = utilities + not_done * next_u
             targets = th.stack([target_r, target_r, target_u, target_u], dim=1)
         current = self._q_values(self.critics, data.observations, data.actions)
         # Per learner and critic F.mse_loss's mean over the batch; each pair's loss is 0.5 times its twins' sum.

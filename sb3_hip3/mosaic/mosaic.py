@@ -153,7 +153,9 @@ class MOSAIC(SAC):
     1. SAC's entropy-coefficient step (``ent_coef="auto"``).
     2. Both critic pairs (Alg. 2 lines 8-11): ``Q_r`` regresses on r_hat, ``Q_u`` on u_hat, each with its own target
        networks and optimizer. Their targets carry no entropy bonus: they estimate the two objectives of Eq. 2
-       exactly, so the bounds used to normalize them below hold.
+       exactly, so the bounds used to normalize them below hold. With ``bounded_targets`` the bootstrapped
+       next-state value is clipped to the discounted returns the replay buffer's signals allow
+       (:meth:`target_value_bounds`).
     3. The objectives on the batch: ``J_k = mean_s min_i Q_k,i(s, a ~ pi(s))``, normalized by
        :class:`~sb3_hip3.mosaic.objectives.ObjectiveScale`: ``J_k_norm = (J_k - lo_k H) / ((hi_k - lo_k) H)``, where
        ``[lo_k, hi_k]`` is the per-step range of r_hat (k = r) or u_hat (k = u) and H the expected discounted
@@ -226,6 +228,12 @@ class MOSAIC(SAC):
         ``(-lo_r / (hi_r - lo_r), -lo_u / (hi_u - lo_u))``, wherever the data's signals lie; started at the data's
         mean returns (HiP3's ``critic_init="data"``) it reads the data's average policy. The Bellman fixed point is
         the same (``benchmarks/results/critic_start.md``).
+    :param bounded_targets: clip each critic pair's bootstrapped value ``min_i Q_target,i(s', a')`` to
+        :meth:`target_value_bounds`, the interval of discounted returns that any policy can earn on rewards (u_hat)
+        in the range the replay buffer has held. Not in the paper: on model rollouts from a narrow dataset (Hopper
+        random) the critics extrapolate past any attainable value and grow without bound
+        (``benchmarks/results/critic_divergence-midi.md``); the clip leaves every attainable fixed point as it is.
+        Logged: ``train/clipped_r``, ``train/clipped_u`` (the share of clipped values per batch).
     :param optimize_memory_usage: SAC's; only ``False`` (a clear error otherwise: the buffer needs every transition's
         own uncertainty).
     :param n_steps: SAC's n-step returns; only 1 (a clear error otherwise: Q_u's n-step target is not implemented).
@@ -253,6 +261,7 @@ class MOSAIC(SAC):
         ascent_gram: str = "parameters",
         ascent_scale: str = "mgda",
         initial_q: tuple[float, float] | None = None,
+        bounded_targets: bool = False,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
         learning_starts: int = 100,
@@ -351,6 +360,7 @@ class MOSAIC(SAC):
         self.ascent_gram = ascent_gram
         self.ascent_scale = ascent_scale
         self.initial_q = None if initial_q is None else (float(initial_q[0]), float(initial_q[1]))
+        self.bounded_targets = bool(bounded_targets)
         self.objective_scale: ObjectiveScale | None = None
         self._scale_refresh_rows = 0
         if _init_setup_model:
@@ -457,6 +467,20 @@ class MOSAIC(SAC):
         self.ent_coef_optimizer.step()
         return ent_coef, ent_coef_loss.item()
 
+    def target_value_bounds(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """
+        The discounted returns any policy can earn on the replay buffer's signals, per critic pair:
+        ``Q_r`` in ``[min(0, r_min), max(0, r_max)] / (1 - gamma)`` (reward units x steps) and ``Q_u`` in
+        ``[0, exp(-u_min / kappa)] / (1 - gamma)`` (steps), with ``r_min``, ``r_max`` and ``u_min`` the extremes of
+        every transition the buffer has held; the 0s are an episode that terminates at once.
+
+        :raises ValueError: if the replay buffer is empty.
+        """
+        reward_min, reward_max, uncertainty_min = self.replay_buffer.signal_ranges(self._vec_normalize_env)
+        steps = 1.0 / (1.0 - self.gamma) if self.gamma < 1.0 else np.inf
+        utility_max = float(np.exp(-uncertainty_min / self.kappa))
+        return (min(0.0, reward_min) * steps, max(0.0, reward_max) * steps), (0.0, utility_max * steps)
+
     def _critic_loss(
         self,
         critic: Any,
@@ -464,35 +488,52 @@ class MOSAIC(SAC):
         rewards: th.Tensor,
         data: MultiObjectiveReplayBufferSamples,
         next_actions: th.Tensor,
-    ) -> th.Tensor:
-        """The TD loss of a critic pair on its own reward (Alg. 2 lines 8-9), a differentiable scalar."""
+        value_bounds: tuple[float, float] | None = None,
+    ) -> tuple[th.Tensor, float]:
+        """
+        The TD loss of a critic pair on its own reward (Alg. 2 lines 8-9), a differentiable scalar.
+
+        :param value_bounds: ``(lo, hi)`` to clip the bootstrapped next-state value to; ``None``: no clip.
+        :return: the loss and the share of the batch's next-state values the bounds clipped.
+        """
         discounts = data.discounts if data.discounts is not None else self.gamma
+        clipped = 0.0
         with th.no_grad():
             next_q, _ = th.min(th.cat(critic_target(data.next_observations, next_actions), dim=1), dim=1, keepdim=True)
+            if value_bounds is not None:
+                bounded = next_q.clamp(*value_bounds)
+                clipped = float((bounded != next_q).float().mean())
+                next_q = bounded
             target_q = rewards + (1 - data.dones) * discounts * next_q
         current_q = critic(data.observations, data.actions)
         loss = 0.5 * sum(F.mse_loss(q, target_q) for q in current_q)
         assert isinstance(loss, th.Tensor)
-        return loss
+        return loss, clipped
 
-    def _critics_step(self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor) -> tuple[float, float]:
+    def _critics_step(
+        self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor, logs: dict[str, list[float]]
+    ) -> None:
         """
-        One TD step of both critic pairs (Alg. 2 lines 8-11), ``Q_r`` on r_hat and ``Q_u`` on u_hat.
+        One TD step of both critic pairs (Alg. 2 lines 8-11), ``Q_r`` on r_hat and ``Q_u`` on u_hat; their losses
+        (and with ``bounded_targets`` the clipped shares) go into ``logs``.
 
         One backward pass for both losses: the pairs share no weight, so each receives exactly the gradient of its own
         loss (bit for bit what two passes give), for one pass of autograd's fixed cost instead of two.
-
-        :return: the two losses.
         """
+        bounds_r, bounds_u = self.target_value_bounds() if self.bounded_targets else (None, None)
         utilities = th.exp(-data.uncertainties / self.kappa)
-        loss_r = self._critic_loss(self.critic, self.critic_target, data.rewards, data, next_actions)
-        loss_u = self._critic_loss(self.critic_u, self.critic_u_target, utilities, data, next_actions)
+        loss_r, clipped_r = self._critic_loss(self.critic, self.critic_target, data.rewards, data, next_actions, bounds_r)
+        loss_u, clipped_u = self._critic_loss(self.critic_u, self.critic_u_target, utilities, data, next_actions, bounds_u)
         self.critic.optimizer.zero_grad()
         self.critic_u.optimizer.zero_grad()
         (loss_r + loss_u).backward()
         self.critic.optimizer.step()
         self.critic_u.optimizer.step()
-        return loss_r.item(), loss_u.item()
+        logs["critic_loss"].append(loss_r.item())
+        logs["critic_u_loss"].append(loss_u.item())
+        if self.bounded_targets:
+            logs["clipped_r"].append(clipped_r)
+            logs["clipped_u"].append(clipped_u)
 
     def _policy_objectives(
         self, observations: th.Tensor, actions_pi: th.Tensor, log_prob: th.Tensor, ent_coef: th.Tensor
@@ -602,7 +643,7 @@ class MOSAIC(SAC):
         logs: dict[str, list[float]] = {
             key: [] for key in ("stage", "psi", "beta_r", "beta_u", "beta_psi", "weight_r", "weight_u", "J_r", "J_u")
         }
-        logs.update(critic_loss=[], critic_u_loss=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
+        logs.update(critic_loss=[], critic_u_loss=[], clipped_r=[], clipped_u=[], actor_loss=[], ent_coef=[], ent_coef_loss=[])
         actor_objective: th.Tensor
         # Listed once per call, not walked through the modules at every step.
         actor_parameters = [p for p in self.actor.parameters() if p.requires_grad]
@@ -627,9 +668,7 @@ class MOSAIC(SAC):
             # Critics of r_hat and u_hat (lines 8-11).
             with th.no_grad():
                 next_actions, _ = self.actor.action_log_prob(data.next_observations)
-            critic_loss, critic_u_loss = self._critics_step(data, next_actions)
-            logs["critic_loss"].append(critic_loss)
-            logs["critic_u_loss"].append(critic_u_loss)
+            self._critics_step(data, next_actions, logs)
 
             # Objectives J = (J_r, J_u) on the batch, normalized, and the constraint Psi(J, v) with dPsi/dJ.
             (g_r, g_u), entropy_bonus, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
