@@ -87,9 +87,10 @@ def scan(args: argparse.Namespace) -> list[str]:
         past_any += found["first_past"] is not None or found["r_claimed"] > ceiling
         returns = "-"
         if pools is not None:
-            dataset = cell.split("-", 1)[1]
+            family, dataset = cell.split("-", 1)
             rows = pools[
-                (pools["dataset"] == dataset)
+                (pools["env"].str.split("-").str[0].str.lower() == family)
+                & (pools["dataset"] == dataset)
                 & (pools["seed"] == int(seed[4:]))
                 & pools["policy"].str.startswith(f"ref{spec['index']}-")
             ]
@@ -121,7 +122,7 @@ def rerun_job(job_path: str, variant: str, work: str, episodes: int) -> str:
     with open(os.path.join(job_path, "job.json")) as file:
         spec = json.load(file)
     run_dir = os.path.dirname(os.path.dirname(os.path.abspath(job_path)))
-    cell, seed = os.path.abspath(job_path).split(os.sep)[-6:-4]
+    cell, seed = os.path.abspath(job_path).split(os.sep)[-5:-3]
     spec["mosaic_kwargs"].update(VARIANTS[variant])
     fields = {key: tuple(value) if isinstance(value, list) else value for key, value in spec.items()}
     job_dir = os.path.join(work, f"{cell}-{seed}-ref{spec['index']}-{variant}")

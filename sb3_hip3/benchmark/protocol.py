@@ -72,6 +72,9 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     },
     # MOSAIC's ascent step: MGDA's weights as they are (Alg. 2) or at unit weight (MOSAIC's ascent_scale).
     "ascent": {"ascent=mgda": {}, "ascent=unit": {"mosaic_kwargs": "dict(ascent_scale='unit')"}},
+    # MOSAIC's critic targets as Alg. 2 has them, or clipped to the returns a policy can earn (bounded_targets; on midi
+    # Hopper random 5 of 15 reference vectors' critics otherwise climb past them: critic_divergence-midi.md).
+    "targets": {"targets=plain": {}, "targets=bounded": {"mosaic_kwargs": "dict(bounded_targets=True)"}},
     # mini's budget: 10,000 real steps, the decaying anchors released at half of it. The weight anchor (anchor_coef)
     # and the behaviour anchor (TD3+BC's weight 0.4, 1 and 2.5, the weights bench_switch measured at the switch).
     "anchor": {
