@@ -13,7 +13,8 @@ critic loss and its last temperature.
 ``rerun`` trains recorded jobs again from their ``job.json`` (same model, start states, seed and budget), as
 recorded (``plain``) and with MOSAIC's ``bounded_targets`` (``bounded``), and reports the same maxima, the bounded
 run's last clipped shares, and each snapshot's (J_r, J_u) by model rollouts and real return (deterministic
-episodes on the same task). The work folder keeps every run, so an interrupted rerun resumes.
+episodes on the same task), and the training's seconds (the blocks' own, from the log). The work folder keeps every
+run, so an interrupted rerun resumes and a finished one is only scored again.
 
     python benchmarks/bench_critic_divergence.py scan --artifacts benchmarks/results/midi/artifacts \\
         --pools benchmarks/results/midi/pools.csv --reward-ceiling 5 --out benchmarks/results/critic_divergence-midi.md
@@ -29,7 +30,6 @@ import json
 import os
 import shlex
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -133,9 +133,7 @@ def rerun_job(job_path: str, variant: str, work: str, episodes: int) -> str:
         device="cpu",
         **fields,
     )
-    start = time.perf_counter()
     records = run_reference_vector_job(job)
-    wall = time.perf_counter() - start
     log = read_job_log(os.path.join(job_dir, "logs"))
     found = job_maxima(spec, log)
     clipped = "-"
@@ -149,7 +147,7 @@ def rerun_job(job_path: str, variant: str, work: str, episodes: int) -> str:
     return (
         f"| {cell} | {seed[4:]} | ref{spec['index']} | {variant} | {found['j_r']:.3g} | {found['j_u']:.3g} "
         f"| {found['r_claimed']:.3g} | {found['u_claimed']:.3g} | {found['first_past'] or '-'} | {clipped} "
-        f"| {found['alpha_last']:.2g} | {'; '.join(snapshots)} | {wall:.0f} |"
+        f"| {found['alpha_last']:.2g} | {'; '.join(snapshots)} | {log['time/time_elapsed'].sum():.0f} |"
     )
 
 
@@ -179,7 +177,7 @@ def main() -> None:
         *header,
         "| cell | seed | job | variant | max J_r_norm | max J_u_norm | claimed r_hat per step | claimed u_hat per step "
         "| first update past u_hat = 1 | last clipped share (Q_r / Q_u) | last alpha "
-        "| snapshots: (J_r, J_u) by model rollouts, real return | wall s |",
+        "| snapshots: (J_r, J_u) by model rollouts, real return | training s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for job_path in args.job:
