@@ -77,13 +77,21 @@ def scan(args: argparse.Namespace) -> list[str]:
     past_any = 0
     ceiling = np.inf if args.reward_ceiling is None else args.reward_ceiling
     jobs = sorted(glob.glob(os.path.join(args.artifacts, "*", "seed*", "hip3-*", "offline", "ref*", "job.json")))
+    read = 0
     for path in jobs:
         job_dir = os.path.dirname(path)
         cell, seed = path[len(args.artifacts) :].strip(os.sep).split(os.sep)[:2]
         with open(path) as file:
             spec = json.load(file)
+        if not os.path.exists(os.path.join(job_dir, "logs", "progress.csv")):
+            # A job that has not started (a running benchmark's).
+            continue
         log = read_job_log(os.path.join(job_dir, "logs"))
+        if "train/J_u" not in log:
+            # One that has not finished its first block.
+            continue
         found = job_maxima(spec, log)
+        read += 1
         past_any += found["first_past"] is not None or found["r_claimed"] > ceiling
         returns = "-"
         if pools is not None:
@@ -102,7 +110,7 @@ def scan(args: argparse.Namespace) -> list[str]:
             f"| {found['critic_loss']:.3g} | {found['alpha_last']:.2g} | {returns} |"
         )
     claim = "u_hat = 1" if args.reward_ceiling is None else f"u_hat = 1 or r_hat = {args.reward_ceiling:g}"
-    lines += ["", f"{past_any} of {len(jobs)} MOSAIC jobs claim more than {claim} per step at some point.", ""]
+    lines += ["", f"{past_any} of {read} MOSAIC jobs claim more than {claim} per step at some point.", ""]
     lines += [
         "| cell | seed | MOPO job | updates | max critic loss | last critic loss | last alpha |",
         "|---|---|---|---|---|---|---|",
