@@ -176,8 +176,12 @@ def main() -> None:
         sub.add_argument("--append", action="store_true", help="add the rows to --out's text")
     args = parser.parse_args()
     th.set_num_threads(1)
-    header = [] if args.append else ["# Offline critics against the returns a policy can earn", ""]
-    header += [*__doc__.strip().splitlines()[:-7], "", f"`{shlex.join(['python', *sys.argv])}`", ""]
+    header = (
+        []
+        if args.append
+        else ["# Offline critics against the returns a policy can earn", "", *__doc__.strip().splitlines()[:-7], ""]
+    )
+    header += [f"`{shlex.join(['python', *sys.argv])}`", ""]
     if args.command == "scan":
         write_table(header + scan(args), args.out, append=args.append)
         return
