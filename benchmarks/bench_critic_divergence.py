@@ -36,8 +36,9 @@ import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import real_return, write_table
+from pool_artifacts import recorded_job
 
-from sb3_hip3.hip3.offline import ReferenceVectorJob, read_job_log, run_reference_vector_job
+from sb3_hip3.hip3.offline import read_job_log, run_reference_vector_job
 from sb3_hip3.mosaic import MOSAIC
 
 VARIANTS = {"plain": {}, "bounded": {"bounded_targets": True}}
@@ -127,20 +128,9 @@ def scan(args: argparse.Namespace) -> list[str]:
 
 
 def rerun_job(job_path: str, variant: str, work: str, episodes: int) -> str:
-    with open(os.path.join(job_path, "job.json")) as file:
-        spec = json.load(file)
-    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(job_path)))
     cell, seed = os.path.abspath(job_path).split(os.sep)[-5:-3]
-    spec["mosaic_kwargs"].update(VARIANTS[variant])
-    fields = {key: tuple(value) if isinstance(value, list) else value for key, value in spec.items()}
-    job_dir = os.path.join(work, f"{cell}-{seed}-ref{spec['index']}-{variant}")
-    job = ReferenceVectorJob(
-        job_dir=job_dir,
-        ensemble_path=os.path.join(run_dir, "model", "ensemble.pt"),
-        start_states_path=os.path.join(run_dir, "model", "start_states.npy"),
-        device="cpu",
-        **fields,
-    )
+    job_dir = os.path.join(work, f"{cell}-{seed}-{os.path.basename(os.path.abspath(job_path))}-{variant}")
+    job, spec = recorded_job(job_path, job_dir, VARIANTS[variant])
     records = run_reference_vector_job(job)
     log = read_job_log(os.path.join(job_dir, "logs"))
     found = job_maxima(spec, log)

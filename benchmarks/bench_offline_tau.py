@@ -14,7 +14,6 @@ than any policy can earn.
 """
 
 import argparse
-import json
 import os
 import shlex
 import sys
@@ -24,24 +23,14 @@ import time
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
+from pool_artifacts import recorded_job
 
-from sb3_hip3.hip3.offline import ReferenceVectorJob, run_reference_vector_job
+from sb3_hip3.hip3.offline import run_reference_vector_job
 
 
 def run(job_path: str, tau: float) -> str:
-    with open(os.path.join(job_path, "job.json")) as file:
-        spec = json.load(file)
-    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(job_path)))
-    spec["mosaic_kwargs"]["tau"] = tau
-    fields = {key: tuple(value) if isinstance(value, list) else value for key, value in spec.items()}
     with tempfile.TemporaryDirectory(prefix="tau-") as job_dir:
-        job = ReferenceVectorJob(
-            job_dir=job_dir,
-            ensemble_path=os.path.join(run_dir, "model", "ensemble.pt"),
-            start_states_path=os.path.join(run_dir, "model", "start_states.npy"),
-            device="cpu",
-            **fields,
-        )
+        job, spec = recorded_job(job_path, job_dir, {"tau": tau})
         start = time.perf_counter()
         records = run_reference_vector_job(job)
         logs = pd.read_csv(os.path.join(job_dir, "logs", "progress.csv")).iloc[-1]

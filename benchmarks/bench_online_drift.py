@@ -29,13 +29,12 @@ not know those states; one that barely moves, by one that does.
 import argparse
 import tempfile
 
-import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 from bench_online_swap import prepared_start, resumed_runs, swap_learner
-from pool_artifacts import Cell, add_cell_arguments, markdown_head, parse_cell
+from pool_artifacts import Cell, add_cell_arguments, episode_states, markdown_head, parse_cell
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
@@ -45,22 +44,6 @@ from sb3_hip3.common.evaluation import evaluation_seed
 from sb3_hip3.data import load_dataset
 
 METRICS = ("action_change", "saturated", "log_std", "q", "q_gain", "q_action_gradient")
-
-
-def task_states(model: SAC, env_id: str, episodes: int, seed: int) -> np.ndarray:
-    """The states of ``episodes`` deterministic episodes of ``model`` on ``env_id`` (the evaluation's seeds)."""
-    env = gym.make(env_id)
-    states = []
-    for episode in range(episodes):
-        observation, _ = env.reset(seed=evaluation_seed(seed) + episode)
-        done = False
-        while not done:
-            states.append(observation)
-            action, _ = model.predict(observation, deterministic=True)
-            observation, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
-    env.close()
-    return np.asarray(states, dtype=np.float32)
 
 
 def deterministic_actions(model: SAC, states: th.Tensor) -> th.Tensor:
@@ -119,9 +102,12 @@ def probe_start(cell: Cell, seed: int, start: str, args: argparse.Namespace) -> 
     layout = Layout(cell.layout.root, args.data_dir, cell.layout.preset)
     dataset = load_dataset(layout.dataset_path(cell.env_id, cell.kind), env_id=cell.env_id)
     rows = np.random.default_rng(seed).choice(len(dataset.observations), size=args.data_states, replace=False)
+    # The start's own deterministic episodes on the task, from the evaluation's seeds.
+    seeds = [evaluation_seed(seed) + episode for episode in range(args.episodes)]
+    task = episode_states(model, cell.task_env_id(args.task), seeds, deterministic=True)
     state_sets = {
         "data": th.as_tensor(dataset.observations[rows], dtype=th.float32),
-        "task": th.as_tensor(task_states(model, cell.task_env_id(args.task), args.episodes, seed)),
+        "task": th.as_tensor(task, dtype=th.float32),
     }
     learner = swap_learner(model, cell, seed, args.task, held_alpha)
     probe = DriftProbe(state_sets, args.steps)

@@ -19,13 +19,12 @@ import os
 import tempfile
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import pandas as pd
 import torch as th
 from bench_critic_ascent import write_table
 from bench_online_swap import add_swap_arguments, prepared_start, swap_learner
-from pool_artifacts import Cell, markdown_head, parse_cell
+from pool_artifacts import Cell, episode_states, markdown_head, parse_cell
 from stable_baselines3 import SAC
 
 import sb3_hip3.envs  # noqa: F401  (registers the novel ids)
@@ -46,25 +45,16 @@ def switch_states(model: SAC, cell: Cell, seed: int, task: str, horizon: int) ->
     step of ``horizon``-step rollouts of the cell's ensemble from each of them, acted by ``model``, (n, obs_dim) (a
     rollout the model ends early starts again from another of the real states).
     """
-    env = gym.make(cell.task_env_id(task))
-    real = []
-    for episode in range(3):
-        obs, _ = env.reset(seed=100 + episode)
-        done = False
-        while not done:
-            real.append(obs)
-            action, _ = model.predict(obs, deterministic=False)
-            obs, _, terminated, truncated, _ = env.step(action)
-            done = terminated or truncated
+    real = episode_states(model, cell.task_env_id(task), [100, 101, 102], deterministic=False)
     ensemble = ProbabilisticEnsemble.load(cell.layout.ensemble_path(cell.env_id, cell.kind, seed), device="cpu")
-    model_env = ModelEnvVecEnv(ensemble, np.asarray(real), env_id=cell.env_id, horizon=horizon, n_envs=len(real), seed=seed)
+    model_env = ModelEnvVecEnv(ensemble, real, env_id=cell.env_id, horizon=horizon, n_envs=len(real), seed=seed)
     obs = model_env.reset()
     for _ in range(horizon):
         action, _ = model.predict(obs, deterministic=False)
         obs, _, _, infos = model_env.step(action)
         # A rollout that ends is reset by the VecEnv: its last state is the terminal observation.
         last = np.array([info.get("terminal_observation", state) for info, state in zip(infos, obs)])
-    return np.asarray(real), last
+    return real, last
 
 
 class EntropyTrace:

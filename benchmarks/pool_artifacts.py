@@ -1,20 +1,26 @@
 """
 What the benchmark scripts that read a run's HiP3 pools share: the arguments naming a cell of a results root, the
-offline folder and pool of one seed there, and the head of the markdown they write.
+offline folder and pool of one seed there, a recorded reference-vector job to train again, the states a policy
+visits, and the head of the markdown they write.
 """
 
 import argparse
+import json
 import os
 import shlex
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import gymnasium as gym
+import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_hip3.benchmark import FAMILY_ENV_IDS, Job, Layout
 from sb3_hip3.envs import novel_env_id
 from sb3_hip3.hip3 import HiP3, ParetoPool, PoolEntry
+from sb3_hip3.hip3.offline import ReferenceVectorJob
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,43 @@ def parse_cell(args: argparse.Namespace, root: str | None = None) -> Cell:
     """The cell ``args`` name, in the results folder ``root`` (default: the preset's own)."""
     family, kind = args.cell.split("-", 1)
     return Cell(FAMILY_ENV_IDS[family], kind, Layout(os.path.join(args.results, root or args.preset), None, args.preset))
+
+
+def recorded_job(job_path: str, job_dir: str, mosaic_overrides: dict[str, Any]) -> tuple[ReferenceVectorJob, dict[str, Any]]:
+    """
+    The reference-vector job recorded in ``job_path`` (its ``job.json``: the run's model, start states, seed and
+    budget) with ``mosaic_overrides`` on its MOSAIC settings, to be trained again in ``job_dir`` on the CPU; and the
+    recorded description (with the overrides).
+    """
+    with open(os.path.join(job_path, "job.json")) as file:
+        spec = json.load(file)
+    spec["mosaic_kwargs"].update(mosaic_overrides)
+    run_dir = os.path.dirname(os.path.dirname(os.path.abspath(job_path)))
+    fields = {key: tuple(value) if isinstance(value, list) else value for key, value in spec.items()}
+    job = ReferenceVectorJob(
+        job_dir=job_dir,
+        ensemble_path=os.path.join(run_dir, "model", "ensemble.pt"),
+        start_states_path=os.path.join(run_dir, "model", "start_states.npy"),
+        device="cpu",
+        **fields,
+    )
+    return job, spec
+
+
+def episode_states(model: BaseAlgorithm, env_id: str, seeds: Sequence[int], deterministic: bool) -> np.ndarray:
+    """The observations of one episode of ``model`` on ``env_id`` per reset seed, in order, (n, obs_dim)."""
+    env = gym.make(env_id)
+    states = []
+    for seed in seeds:
+        observation, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            states.append(observation)
+            action, _ = model.predict(observation, deterministic=deterministic)
+            observation, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+    env.close()
+    return np.asarray(states)
 
 
 def markdown_head(title: str, doc: str) -> list[str]:

@@ -28,6 +28,19 @@ def assert_same_state(got: MOSAIC, want: MOSAIC, atol: float = 1e-6) -> None:
         th.testing.assert_close(got_state[name], value, rtol=1e-5, atol=atol, msg=name)
 
 
+def train_alone_and_in_a_lockstep_of_one(alone: MOSAIC, lockstep: MOSAIC, gradient_steps: int) -> None:
+    """``gradient_steps`` updates of ``alone`` by MOSAIC's own ``train`` and of ``lockstep`` by a lockstep of one."""
+    # The same draws in the same order: batch indices from NumPy, then the policy's and the next actions' noise.
+    np.random.seed(3)
+    th.manual_seed(3)
+    alone.train(gradient_steps=gradient_steps, batch_size=alone.batch_size)
+    np.random.seed(3)
+    th.manual_seed(3)
+    trainer = LockstepMOSAIC([lockstep])
+    trainer.train(gradient_steps)
+    trainer.write_to_learners()
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [
@@ -42,15 +55,7 @@ def assert_same_state(got: MOSAIC, want: MOSAIC, atol: float = 1e-6) -> None:
 def test_a_learner_alone_steps_as_mosaic_does(kwargs):
     alone = make_mosaic(**kwargs).learn(200)
     lockstep = make_mosaic(**kwargs).learn(200)
-    # The same draws in the same order: batch indices from NumPy, then the policy's and the next actions' noise.
-    np.random.seed(3)
-    th.manual_seed(3)
-    alone.train(gradient_steps=30, batch_size=64)
-    np.random.seed(3)
-    th.manual_seed(3)
-    trainer = LockstepMOSAIC([lockstep])
-    trainer.train(30)
-    trainer.write_to_learners()
+    train_alone_and_in_a_lockstep_of_one(alone, lockstep, 30)
     assert_same_state(lockstep, alone)
     assert lockstep._n_updates == alone._n_updates
     assert lockstep.logger.name_to_value["train/stage"] == pytest.approx(alone.logger.name_to_value["train/stage"])
@@ -66,14 +71,7 @@ def test_a_learner_alone_clips_its_targets_as_mosaic_does(fitted_ensemble):
                 network[-1].bias.fill_(1e4)
         models.append(model)
     alone, lockstep = models
-    np.random.seed(3)
-    th.manual_seed(3)
-    alone.train(gradient_steps=30, batch_size=32)
-    np.random.seed(3)
-    th.manual_seed(3)
-    trainer = LockstepMOSAIC([lockstep])
-    trainer.train(30)
-    trainer.write_to_learners()
+    train_alone_and_in_a_lockstep_of_one(alone, lockstep, 30)
     assert_same_state(lockstep, alone, atol=1e-5)
     for key in ("train/clipped_r", "train/clipped_u", "train/critic_u_loss"):
         assert lockstep.logger.name_to_value[key] == pytest.approx(alone.logger.name_to_value[key], rel=1e-5), key

@@ -385,6 +385,10 @@ class LockstepMOSAIC:
         ]
         logs: list[dict[str, list[float]]] = [{} for _ in range(n)]
         actor_parameters = self.actor.parameters()
+        # The buffers do not change during one call: their bounds hold for every step of it.
+        value_bounds = None
+        if first.bounded_targets:
+            value_bounds = th.tensor([learner.target_value_bounds() for learner in self.learners], device=self.device)
 
         for gradient_step in range(gradient_steps):
             data = self._sample()
@@ -393,7 +397,7 @@ class LockstepMOSAIC:
             ent_coef = self._temperature_step(log_prob, logs)
             with th.no_grad():
                 next_actions, _ = self._action_log_prob(data.next_observations)
-            self._critics_step(data, next_actions, logs)
+            self._critics_step(data, next_actions, logs, value_bounds)
 
             scales = [learner.current_objective_scale() for learner in self.learners]
             policy_inputs = self._critic_inputs(data.observations, actions_pi)
@@ -452,11 +456,17 @@ class LockstepMOSAIC:
         return ent_coef
 
     def _critics_step(
-        self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor, logs: list[dict[str, list[float]]]
+        self,
+        data: MultiObjectiveReplayBufferSamples,
+        next_actions: th.Tensor,
+        logs: list[dict[str, list[float]]],
+        value_bounds: th.Tensor | None = None,
     ) -> None:
         """
-        Every learner's four critics, one TD step (Alg. 2 lines 8-11), one backward pass; with ``bounded_targets``
-        each learner's next-state values clipped to its own :meth:`MOSAIC.target_value_bounds`.
+        Every learner's four critics, one TD step (Alg. 2 lines 8-11), one backward pass.
+
+        :param value_bounds: each learner's :meth:`MOSAIC.target_value_bounds`, (n, 2 pairs, 2 ends), to clip its
+            next-state values to; ``None``: no clip.
         """
         first = self.learners[0]
         discounts = data.discounts if data.discounts is not None else first.gamma
@@ -465,11 +475,11 @@ class LockstepMOSAIC:
             next_q = self._q_values(self.critic_targets, data.next_observations, next_actions)
             not_done = (1 - data.dones) * discounts
             next_r, next_u = th.min(next_q[:, 0], next_q[:, 1]), th.min(next_q[:, 2], next_q[:, 3])
-            if first.bounded_targets:
-                # (n, 2 pairs, 2 ends), broadcast over each learner's batch.
-                bounds = th.tensor([learner.target_value_bounds() for learner in self.learners], device=self.device)
-                clipped_r = next_r.clamp(bounds[:, 0, 0, None, None], bounds[:, 0, 1, None, None])
-                clipped_u = next_u.clamp(bounds[:, 1, 0, None, None], bounds[:, 1, 1, None, None])
+            if value_bounds is not None:
+                # Broadcast over each learner's batch.
+                bounds = value_bounds[:, :, :, None, None]
+                clipped_r = next_r.clamp(bounds[:, 0, 0], bounds[:, 0, 1])
+                clipped_u = next_u.clamp(bounds[:, 1, 0], bounds[:, 1, 1])
                 pairs = ((clipped_r, next_r), (clipped_u, next_u))
                 shares = [(clipped != value).float().mean(dim=(1, 2)) for clipped, value in pairs]
                 for log, (share_r, share_u) in zip(logs, th.stack(shares, dim=1).tolist()):

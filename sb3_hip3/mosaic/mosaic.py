@@ -511,16 +511,22 @@ class MOSAIC(SAC):
         return loss, clipped
 
     def _critics_step(
-        self, data: MultiObjectiveReplayBufferSamples, next_actions: th.Tensor, logs: dict[str, list[float]]
+        self,
+        data: MultiObjectiveReplayBufferSamples,
+        next_actions: th.Tensor,
+        logs: dict[str, list[float]],
+        value_bounds: tuple[tuple[float, float], tuple[float, float]] | None = None,
     ) -> None:
         """
         One TD step of both critic pairs (Alg. 2 lines 8-11), ``Q_r`` on r_hat and ``Q_u`` on u_hat; their losses
-        (and with ``bounded_targets`` the clipped shares) go into ``logs``.
+        (and, given ``value_bounds``, the clipped shares) go into ``logs``.
 
         One backward pass for both losses: the pairs share no weight, so each receives exactly the gradient of its own
         loss (bit for bit what two passes give), for one pass of autograd's fixed cost instead of two.
+
+        :param value_bounds: :meth:`target_value_bounds` to clip the pairs' bootstrapped values to; ``None``: no clip.
         """
-        bounds_r, bounds_u = self.target_value_bounds() if self.bounded_targets else (None, None)
+        bounds_r, bounds_u = (None, None) if value_bounds is None else value_bounds
         utilities = th.exp(-data.uncertainties / self.kappa)
         loss_r, clipped_r = self._critic_loss(self.critic, self.critic_target, data.rewards, data, next_actions, bounds_r)
         loss_u, clipped_u = self._critic_loss(self.critic_u, self.critic_u_target, utilities, data, next_actions, bounds_u)
@@ -531,7 +537,7 @@ class MOSAIC(SAC):
         self.critic_u.optimizer.step()
         logs["critic_loss"].append(loss_r.item())
         logs["critic_u_loss"].append(loss_u.item())
-        if self.bounded_targets:
+        if value_bounds is not None:
             logs["clipped_r"].append(clipped_r)
             logs["clipped_u"].append(clipped_u)
 
@@ -649,6 +655,8 @@ class MOSAIC(SAC):
         actor_parameters = [p for p in self.actor.parameters() if p.requires_grad]
         critic_parameters = [*self.critic.parameters(), *self.critic_u.parameters()]
         critic_target_parameters = [*self.critic_target.parameters(), *self.critic_u_target.parameters()]
+        # The buffer does not change during one call: its bounds hold for every step of it.
+        value_bounds = self.target_value_bounds() if self.bounded_targets else None
 
         for gradient_step in range(gradient_steps):
             data: MultiObjectiveReplayBufferSamples = self.replay_buffer.sample(  # type: ignore[assignment]
@@ -668,7 +676,7 @@ class MOSAIC(SAC):
             # Critics of r_hat and u_hat (lines 8-11).
             with th.no_grad():
                 next_actions, _ = self.actor.action_log_prob(data.next_observations)
-            self._critics_step(data, next_actions, logs)
+            self._critics_step(data, next_actions, logs, value_bounds)
 
             # Objectives J = (J_r, J_u) on the batch, normalized, and the constraint Psi(J, v) with dPsi/dJ.
             (g_r, g_u), entropy_bonus, j_norm = self._policy_objectives(data.observations, actions_pi, log_prob, ent_coef)
