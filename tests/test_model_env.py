@@ -112,6 +112,40 @@ def test_termination_function_ends_episodes_as_terminated(fitted_ensemble, start
             assert info["TimeLimit.truncated"] is False
 
 
+def test_rollout_episodes_stop_counting_at_each_episodes_end(fitted_ensemble, start_states):
+    from sb3_hip3.dynamics.rollouts import model_rollout_episodes, model_rollout_objectives
+
+    def terminate_if_first_coordinate_positive(obs, actions, next_obs):
+        return next_obs[:, 0] > 0.0
+
+    class TanhPolicy:
+        def predict(self, obs, deterministic=True):
+            return np.tanh(obs[:, :ACTION_DIM]), None
+
+    def make_env():
+        return ModelEnvVecEnv(
+            fitted_ensemble, start_states, termination_fn=terminate_if_first_coordinate_positive, horizon=6, n_envs=32, seed=4
+        )
+
+    episodes = model_rollout_episodes(TanhPolicy(), make_env(), kappa=2.0, gamma=0.9)
+    # The twin env's first done per sub-env ends its episode; what it does after its auto-reset must not count.
+    env = make_env()
+    obs = env.reset()
+    want = np.zeros((32, 3))
+    alive = np.ones(32, dtype=bool)
+    for t in range(6):
+        obs, rewards, dones, infos = env.step(TanhPolicy().predict(obs)[0])
+        utilities = np.exp(-np.array([info["uncertainty"] for info in infos]) / 2.0)
+        want[alive] += np.stack([0.9**t * rewards, 0.9**t * utilities, np.ones(32)], axis=1)[alive]
+        alive &= ~dones
+    np.testing.assert_allclose(episodes, want)
+    lengths = episodes[:, 2]
+    assert (lengths < 6).any() and (lengths == 6).any() and lengths.min() >= 1
+    np.testing.assert_array_equal(
+        model_rollout_objectives(TanhPolicy(), make_env(), kappa=2.0, gamma=0.9), episodes[:, :2].mean(axis=0)
+    )
+
+
 def test_env_id_selects_the_family_termination_function(fitted_ensemble):
     from sb3_hip3.dynamics.termination import hopper_termination
 
