@@ -64,7 +64,9 @@ def pool_rates(offline_dir: str, n_rollouts: int | None) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def rates_tables(cell: Cell, seeds: list[int], method: str, overrides: tuple, n_rollouts: int | None) -> list[str]:
+def rates_tables(
+    cell: Cell, seeds: list[int], method: str, overrides: tuple[tuple[str, object], ...], n_rollouts: int | None
+) -> list[str]:
     """The per-policy table and the per-seed rank correlations of one method (``hip3`` or ``hip3[variant]``)."""
     episodes = "the jobs' own number of" if n_rollouts is None else str(n_rollouts)
     lines = [
