@@ -49,7 +49,7 @@ def pool_rates(offline_dir: str, n_rollouts: int | None) -> pd.DataFrame:
             env_id=job["env_id"],
             horizon=job["model_eval_horizon"],
             n_envs=n_rollouts or job["n_model_eval_rollouts"],
-            seed=job["seed"] + 1,
+            seed=None if job["seed"] is None else job["seed"] + 1,
         )
         model = entry.load_model("cpu", HiP3.pool_algorithm)
         episodes = model_rollout_episodes(model, env, kappa=job["mosaic_kwargs"]["kappa"])
