@@ -482,6 +482,37 @@ def test_report_only_rewrites_the_report_from_finished_jobs_and_keeps_its_comman
         main(["--preset", "smoke", "--out", str(tmp_path / "empty"), "--report-only"])
 
 
+def test_an_ablation_report_weighs_its_variants_against_the_grids_runs(tmp_path):
+    def finish(layout, job, score):
+        records = [{"online_steps": 300, "normalized_score": score, "return": 10 * score}]
+        _write_done(layout, job, wall_s=1.0, records=records)
+
+    grid = Layout(str(tmp_path / "smoke"), None, "smoke", results_root=str(tmp_path))
+    ablation = Layout(str(tmp_path / "smoke-ablation-targets"), None, "smoke", results_root=str(tmp_path))
+    for seed, score in ((0, 10.0), (1, 14.0)):
+        finish(grid, Job("online", "hip3", "Hopper-v4", "random", seed, "novel"), score)
+        bounded = (("mosaic_kwargs", "dict(bounded_targets=True)"),)
+        finish(ablation, Job("online", "hip3", "Hopper-v4", "random", seed, "novel", "targets=bounded", bounded), 30.0)
+    # A grid run of a cell the ablation did not run, and one of another method: neither is the default variant's.
+    finish(grid, Job("online", "hip3", "Hopper-v4", "random", 0, "same"), 50.0)
+    finish(grid, Job("online", "sac", "Hopper-v4", "random", 0, "novel"), 70.0)
+
+    runs = collect_runs(ablation)
+    write_report(ablation, runs, "smoke", "targets")
+    report = open(os.path.join(ablation.root, "REPORT.md")).read()
+    assert "| Hopper-v4 | random | novel | **30.0 ± 0.0 (n=2)** | 12.0 ± 2.8 (n=2) |" in report
+    assert "`hip3[targets=plain]`: the grid's runs" in report and "50.0" not in report and "70.0" not in report
+    assert "hip3[targets=plain] has the best mean in 0 of 1 cells" in report
+    # runs.csv keeps this folder's own runs.
+    assert set(pd.read_csv(os.path.join(ablation.root, "runs.csv"))["method"]) == {"hip3[targets=bounded]"}
+
+    # Where the ablation ran its default variant, its own runs stand and the grid's are not added.
+    finish(ablation, Job("online", "hip3", "Hopper-v4", "random", 0, "novel", "targets=plain"), 20.0)
+    write_report(ablation, collect_runs(ablation), "smoke", "targets")
+    report = open(os.path.join(ablation.root, "REPORT.md")).read()
+    assert "20.0 ± n/a (n=1)" in report and "the grid's runs" not in report
+
+
 def test_summary_over_the_last_evaluations_and_the_standing_sentences(tmp_path):
     rows = []
     for method, seed, scores in (("hip3", 0, [0, 10, 20, 30]), ("hip3", 1, [0, 20, 30, 40]), ("sac", 0, [0, 5, 5, 50])):

@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
         root = results_folder(args.out, args.preset, args.ablation)
         if not os.path.isdir(os.path.join(root, "jobs")):
             parser.error(f"--report-only: {root} holds no jobs")
-        runs = rewrite_report(Layout(root, args.data_dir, args.preset), args.preset, args.ablation)
+        layout = Layout(root, args.data_dir, args.preset, results_root=args.out)
+        runs = rewrite_report(layout, args.preset, args.ablation)
         print(summary_table(runs).to_string(index=False) if not runs.empty else "No finished online job.")
         return 0
     cells = list(TRACKED_CELLS)

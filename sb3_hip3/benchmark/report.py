@@ -4,13 +4,14 @@ The results of a benchmark's finished jobs: ``runs.csv``, ``pools.csv``, ``switc
 """
 
 import os
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from sb3_hip3.benchmark.protocol import ABLATIONS, SWITCH_METHODS
 from sb3_hip3.benchmark.settings import METHOD_REVISIONS, ONLINE_REVISIONS, budget, preset_settings
-from sb3_hip3.benchmark.store import Layout, finished_results
+from sb3_hip3.benchmark.store import Layout, finished_results, grid_results_as_variant
 from sb3_hip3.common.evaluation import SWITCH_STEPS
 from sb3_hip3.common.families import env_family
 from sb3_hip3.common.io import write_text_atomically
@@ -93,29 +94,61 @@ def switch_summary(switch: pd.DataFrame) -> pd.DataFrame:
     return table.round(1).reset_index()
 
 
+def _run_rows(result: dict[str, Any], method: str) -> list[dict[str, Any]]:
+    """The :data:`RUN_COLUMNS` rows of one finished online job's evaluations, labelled ``method``."""
+    job = result["job"]
+    return [
+        {
+            "method": method,
+            "env": job["env_id"],
+            "dataset": job["dataset"],
+            "task": job["task"],
+            "seed": job["seed"],
+            "online_steps": record["online_steps"],
+            "normalized_score": record["normalized_score"],
+            "return": record["return"],
+            "wall_s": result["wall_s"],
+        }
+        for record in result["records"]
+    ]
+
+
 def collect_runs(layout: Layout) -> pd.DataFrame:
     """Every evaluation of every finished online job, written to ``runs.csv`` (atomically)."""
     rows = []
     for result in finished_results(layout, "online"):
         job = result["job"]
-        method = job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]"
-        for record in result["records"]:
-            rows.append(
-                {
-                    "method": method,
-                    "env": job["env_id"],
-                    "dataset": job["dataset"],
-                    "task": job["task"],
-                    "seed": job["seed"],
-                    "online_steps": record["online_steps"],
-                    "normalized_score": record["normalized_score"],
-                    "return": record["return"],
-                    "wall_s": result["wall_s"],
-                }
-            )
+        rows += _run_rows(result, job["method"] if not job["variant"] else f"{job['method']}[{job['variant']}]")
     runs = pd.DataFrame(rows, columns=list(RUN_COLUMNS))
     _write_csv(layout, runs, "runs.csv")
     return runs
+
+
+def grid_runs_as_default(layout: Layout, runs: pd.DataFrame, ablation: str) -> pd.DataFrame:
+    """
+    The grid's runs of each method of ``runs``, labelled as ``ablation``'s default variant (:func:`default_variant`),
+    in the cells of ``runs`` that hold no run of that method and variant: the variant's settings are the grid's, so
+    an ablation runs only its other variants and its REPORT weighs them against the grid's runs
+    (:func:`grid_results_as_variant`).
+    """
+    rows: list[dict[str, Any]] = []
+    cells = set(zip(runs["env"], runs["dataset"], runs["task"]))
+    methods = {label.split("[")[0] for label in runs["method"]}
+    for env_id in sorted(set(runs["env"])):
+        variant = default_variant(ablation, env_id, layout.preset)
+        for result in grid_results_as_variant(layout, variant, ABLATIONS[ablation][variant]):
+            job = result["job"]
+            label = f"{job['method']}[{variant}]"
+            own = runs[runs["method"] == label]
+            cell = (job["env_id"], job["dataset"], job["task"])
+            if (
+                job["method"] in methods
+                and cell[0] == env_id
+                and cell in cells
+                and cell not in set(zip(own["env"], own["dataset"], own["task"]))
+            ):
+                rows += _run_rows(result, label)
+    return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
 
 
 def summary_table(runs: pd.DataFrame, last: int = 1) -> pd.DataFrame:
@@ -249,6 +282,16 @@ def write_report(
         f"{revisions}.",
         "",
     ]
+    if ablation is not None and not runs.empty:
+        from_grid = grid_runs_as_default(layout, runs, ablation)
+        if not from_grid.empty:
+            runs = pd.concat([runs, from_grid], ignore_index=True)
+            labels = ", ".join(f"`{label}`" for label in sorted(set(from_grid["method"])))
+            lines += [
+                f"{labels}: the grid's runs (`{layout.preset}/jobs`, the same settings), not copied here; `runs.csv` "
+                "holds this folder's own.",
+                "",
+            ]
     if runs.empty:
         lines.append("No finished online job yet.")
     else:

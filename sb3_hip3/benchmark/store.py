@@ -204,6 +204,26 @@ def finished_ensemble_twin(job: Job, layout: Layout, dataset_sha256: str) -> tup
     return None
 
 
+def grid_results_as_variant(layout: Layout, variant: str, overrides: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """
+    The grid's finished online results that compute what this ablation folder's ``variant`` (with ``overrides``)
+    would: the grid's jobs whose settings are the variant's, as an ablation's default variant's are. Nothing when
+    the layout names no ``results_root`` or its preset has no grid folder there.
+    """
+    if layout.results_root is None:
+        return
+    grid = Layout(results_folder(layout.results_root, layout.preset, None), layout.data_dir, layout.preset)
+    if os.path.abspath(grid.root) == os.path.abspath(layout.root):
+        return
+    for result in finished_results(grid, "online"):
+        job = _job_of(result)
+        twin = replace(job, variant=variant, overrides=tuple(sorted(overrides.items())))
+        if not job.variant and _without_identity(job_settings(twin, layout.preset)) == _without_identity(
+            job_settings(job, layout.preset)
+        ):
+            yield result
+
+
 def _without_identity(settings: dict[str, Any]) -> dict[str, Any]:
     """A job's settings less its name (the variant's label and overrides): what it computes."""
     return {key: value for key, value in settings.items() if key != "job"}
