@@ -133,20 +133,15 @@ def grid_runs_as_default(layout: Layout, runs: pd.DataFrame, ablation: str) -> p
     """
     rows: list[dict[str, Any]] = []
     cells = set(zip(runs["env"], runs["dataset"], runs["task"]))
+    present = set(zip(runs["method"], runs["env"], runs["dataset"], runs["task"]))
     methods = {label.split("[")[0] for label in runs["method"]}
     for env_id in sorted(set(runs["env"])):
         variant = default_variant(ablation, env_id, layout.preset)
         for result in grid_results_as_variant(layout, variant, ABLATIONS[ablation][variant]):
             job = result["job"]
-            label = f"{job['method']}[{variant}]"
-            own = runs[runs["method"] == label]
             cell = (job["env_id"], job["dataset"], job["task"])
-            if (
-                job["method"] in methods
-                and cell[0] == env_id
-                and cell in cells
-                and cell not in set(zip(own["env"], own["dataset"], own["task"]))
-            ):
+            label = f"{job['method']}[{variant}]"
+            if job["method"] in methods and cell[0] == env_id and cell in cells and (label, *cell) not in present:
                 rows += _run_rows(result, label)
     return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
 
