@@ -5,7 +5,8 @@ value of the first state (``Q(s0)``, the twin minimum at the deterministic actio
 discounted return ``G0``, and what those deterministic episodes do (their length and how far the body's root moves
 forward, metres), on the cell's task and on its novel variant.
 
-Reads a benchmark run's artifacts (no training). Episodes seeded from 100 (return) and 200 (Q against G).
+Reads a benchmark run's artifacts (no training); ``--ablation`` / ``--variant`` read an ablation variant's pools.
+Episodes seeded from 100 (return) and 200 (Q against G).
 
     python benchmarks/bench_start_profile.py --results benchmarks/results --preset midi --cell hopper-medium-replay \\
         --seeds 0 --starts mopo hip3:ref2-plus-0 --episodes 5 \\
@@ -13,6 +14,8 @@ Reads a benchmark run's artifacts (no training). Episodes seeded from 100 (retur
 """
 
 import argparse
+import dataclasses
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +28,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_hip3.envs  # noqa: F401  (registers the novel ids)
+from sb3_hip3.benchmark import ABLATIONS, results_folder
 
 
 def value_against_return(model: SAC, env: gym.Env, n_episodes: int, gamma: float) -> tuple[float, float, float, float]:
@@ -57,10 +61,17 @@ def main() -> None:
     add_cell_arguments(parser)
     parser.add_argument("--starts", nargs="+", required=True)
     parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--ablation", choices=sorted(ABLATIONS), help="read the pools of this ablation's --variant")
+    parser.add_argument("--variant", help="with --ablation: the variant whose pools the hip3 starts name")
     args = parser.parse_args()
+    if (args.ablation is None) != (args.variant is None):
+        parser.error("--ablation and --variant go together")
     th.set_num_threads(1)
-    cell = parse_cell(args)
-    title = f"Offline starts at the switch ({args.preset}, {args.cell})"
+    root = os.path.basename(results_folder(args.results, args.preset, args.ablation))
+    cell = parse_cell(args, root)
+    if args.ablation is not None:
+        cell = dataclasses.replace(cell, overrides=tuple(ABLATIONS[args.ablation][args.variant].items()))
+    title = f"Offline starts at the switch ({root}, {args.cell})"
     lines = [
         *markdown_head(title, __doc__),
         "",

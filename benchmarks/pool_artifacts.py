@@ -25,14 +25,19 @@ from sb3_hip3.hip3.offline import ReferenceVectorJob
 
 @dataclass(frozen=True)
 class Cell:
-    """One benchmark cell of a results root: its env, its dataset kind and the root's layout."""
+    """
+    One benchmark cell of a results root: its env, its dataset kind, the root's layout and, in an ablation's root,
+    the HiP3 preset overrides of the variant whose pools it reads (none: the preset's own).
+    """
 
     env_id: str
     kind: str
     layout: Layout
+    overrides: tuple[tuple[str, object], ...] = ()
 
-    def offline_dir(self, seed: int, overrides: tuple[tuple[str, object], ...] = ()) -> str:
-        """The HiP3 offline artifacts of ``seed`` (of an ablation variant, given its ``overrides``)."""
+    def offline_dir(self, seed: int, overrides: tuple[tuple[str, object], ...] | None = None) -> str:
+        """The HiP3 offline artifacts of ``seed`` (of an ablation variant, given its ``overrides``; default the cell's)."""
+        overrides = self.overrides if overrides is None else overrides
         return self.layout.offline_dir(Job("offline", "hip3", self.env_id, self.kind, seed, overrides=overrides))
 
     def pool(self, seed: int) -> ParetoPool:
