@@ -3,6 +3,8 @@ import glob
 import json
 import os
 import shutil
+import subprocess
+import sys
 
 import pandas as pd
 import pytest
@@ -407,6 +409,39 @@ def test_a_method_that_reads_no_dataset_runs_once_per_env(tmp_path):
     # The copy computed nothing: its time and its machine stay the twin's.
     assert done["wall_s"] == 0.0 and done["machine"] == {"cpu": "the twin's", "cpu_capability": "AVX2"}
     assert sorted(collect_runs(layout)["dataset"]) == ["medium-replay", "random"]
+
+
+def test_a_job_another_process_runs_fails_at_once_and_writes_nothing(tmp_path):
+    # A restarted runner beside a worker its stopped predecessor left running: the two must not share a job.
+    layout = Layout(str(tmp_path), None, "smoke")
+    twin = Job("online", "sac", "Hopper-v4", "random", 0, "same")
+    copy = dataclasses.replace(twin, dataset="medium-replay")
+    _write_result(layout, twin, settings_hash(twin, "smoke"), {"online_steps": 300, "normalized_score": 3.0})
+    log = os.path.join(layout.job_dir(copy), "log.txt")
+    os.makedirs(layout.job_dir(copy))
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_SCRIPT, log], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RuntimeError, match=f"job {copy.name} is running in another process"):
+            execute(copy, layout, "smoke")
+        assert not os.path.exists(os.path.join(layout.job_dir(copy), "done.json")) and os.path.getsize(log) == 0
+    finally:
+        holder.communicate("")
+    # Once the other process is gone, the job runs (here: copies its twin).
+    assert execute(copy, layout, "smoke") == copy.name and is_done(copy, layout)
+
+
+#: A process that holds a job's log as a running job does, until its stdin closes.
+HOLD_SCRIPT = """
+import sys
+from sb3_hip3.common.io import hold_exclusively
+with open(sys.argv[1], "a") as log:
+    hold_exclusively(log, "the first run")
+    print("held", flush=True)
+    sys.stdin.read()
+"""
 
 
 def _write_result(layout, job, settings, record):

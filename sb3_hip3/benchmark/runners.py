@@ -11,7 +11,7 @@ import shutil
 import time
 import traceback
 from dataclasses import asdict
-from typing import Any
+from typing import Any, TextIO
 
 import gymnasium as gym
 import mujoco
@@ -28,7 +28,7 @@ from sb3_hip3.benchmark.settings import method_settings, offline_updates, preset
 from sb3_hip3.benchmark.store import Layout, finished_ensemble_twin, finished_twin, pool_digest, write_json
 from sb3_hip3.common.evaluation import SWITCH_STEPS, evaluation_seed
 from sb3_hip3.common.families import env_family
-from sb3_hip3.common.io import atomic_path, save_atomically
+from sb3_hip3.common.io import atomic_path, hold_exclusively, save_atomically
 from sb3_hip3.data import OfflineDataset, load_dataset, make_dataset
 from sb3_hip3.dynamics import ProbabilisticEnsemble
 from sb3_hip3.envs import novel_env_id
@@ -255,14 +255,25 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
     """
     Run one job in this process (one torch thread), its output in ``<job_dir>/log.txt``; returns its name.
 
-    Its ``done.json`` records the machine that computed it (:func:`machine_record`); a job that copies a finished
-    twin keeps the twin's time and machine.
+    The process holds the job's log for the whole job (:func:`~sb3_hip3.common.io.hold_exclusively`): a second process
+    given the same job, such as a restarted runner beside a worker its stopped predecessor left running, fails at once
+    and writes nothing of the job's. Its ``done.json`` records the machine that computed it (:func:`machine_record`); a
+    job that copies a finished twin keeps the twin's time and machine.
 
     :param pool_jobs: processes (of one torch thread each) for the reference vectors of a HiP3 or LS-pool offline job.
+    :raises RuntimeError: another process is running the job.
     """
     th.set_num_threads(1)
     job_dir = layout.job_dir(job)
     os.makedirs(job_dir, exist_ok=True)
+    with open(os.path.join(job_dir, "log.txt"), "a") as log:
+        hold_exclusively(log, f"job {job.name}")
+        return _execute_held(job, layout, preset, device, pool_jobs, log)
+
+
+def _execute_held(job: Job, layout: Layout, preset: str, device: str, pool_jobs: int, log: TextIO) -> str:
+    """:func:`execute` once this process holds the job's ``log``."""
+    job_dir = layout.job_dir(job)
     # The settings this job runs with, read before it starts: a YAML edited meanwhile must not relabel its result.
     expected_hash = settings_hash(job, preset)
     found = finished_twin(job, layout)
@@ -273,8 +284,7 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
         # A twin of this grid by its name, one of the preset's grid by its folder under the results root.
         local = twin_dir == layout.job_dir(twin)
         source = result.get("same_as", twin.name if local else os.path.relpath(twin_dir, os.path.dirname(layout.root)))
-        with open(os.path.join(job_dir, "log.txt"), "a") as log:
-            log.write(f"== {job.name}: the same settings as {source}, whose result is copied\n")
+        log.write(f"== {job.name}: the same settings as {source}, whose result is copied\n")
         # No compute was spent here: the run's time stays with the job that ran it.
         result.update(job=asdict(job), settings_hash=expected_hash, same_as=source, wall_s=0.0)
         write_json(os.path.join(job_dir, "done.json"), result)
@@ -282,8 +292,8 @@ def execute(job: Job, layout: Layout, preset: str, device: str = "cpu", pool_job
     # The pool it reads, as its offline result names it before the run (a copy above keeps its twin's).
     pool = pool_digest(job, layout)
     start = time.perf_counter()
-    with open(os.path.join(job_dir, "log.txt"), "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')}")
+    with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        print(f"== {job.name} started {time.strftime('%Y-%m-%d %H:%M:%S')} (pid {os.getpid()})")
         try:
             if job.kind == "offline":
                 records = run_offline_job(job, layout, preset, device, pool_jobs)

@@ -5,7 +5,12 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
+
+try:
+    import fcntl
+except ImportError:  # Windows has no flock: there a file is not held (hold_exclusively does nothing).
+    fcntl = None  # type: ignore[assignment]
 
 
 def current_umask() -> int:
@@ -49,3 +54,23 @@ def save_atomically(model: Any, path: str | os.PathLike) -> None:
     """``model.save`` (an SB3 model) to ``path`` through :func:`atomic_path`."""
     with atomic_path(path, suffix=".zip") as tmp:
         model.save(tmp)
+
+
+def hold_exclusively(file: IO[Any], what: str) -> None:
+    """
+    Hold an open file for this process alone until the process closes it or dies (``flock``, which the OS releases
+    with the process): a second process that tries to hold it fails at once instead of writing beside the first.
+
+    :param file: an open file (e.g. a job's log, opened for appending).
+    :param what: what holding it stands for, for the error (e.g. ``"job offline-hip3-...-seed1"``).
+    :raises RuntimeError: another process holds the file.
+    """
+    if fcntl is None:
+        return
+    try:
+        fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise RuntimeError(
+            f"{what} is running in another process, which holds {file.name}: let it finish or stop it (a worker process "
+            "of a stopped run goes on with its job)"
+        ) from None
