@@ -64,6 +64,9 @@ paper: &paper
   # Alg. 1 line 6 ("Initialize a policy") is silent: 0 keeps SB3's initialization; n > 0 starts every reference
   # vector's policy from n steps of behaviour cloning on the dataset (P3's initialization), beside the offline budget.
   bc_steps: 0
+  # Not in the paper (Alg. 1 line 6 again): n > 0 trains one policy n blocks toward the middle vector and starts every
+  # reference vector's policy from it, so each pool policy's lineage holds n more blocks; 0: each vector anew.
+  shared_start_blocks: 0
   # Not in the paper: rate of a Polyak average of each vector's actor weights (per actor step) that its snapshots
   # hold instead of the last weights; 0: the last weights (Alg. 1 line 12). Measured: benchmarks/results/pool_noise.md.
   snapshot_averaging: 0.0

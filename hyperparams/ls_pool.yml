@@ -32,6 +32,7 @@ paper: &paper
   deployment_window: 10           # hip3.yml's
   deployment_choice: 'bandit'     # hip3.yml's
   bc_steps: 0                     # hip3.yml's
+  shared_start_blocks: 0          # hip3.yml's; the LS pool's jobs differ in their penalty alone
   snapshot_averaging: 0.0         # hip3.yml's
   pool_trainer: 'process'         # hip3.yml's; lockstep training is MOSAIC's, the LS pool's learners are SACs
   critic_init: 'zero'             # hip3.yml's; the data start is MOSAIC's

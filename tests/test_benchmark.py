@@ -30,6 +30,7 @@ from sb3_hip3.benchmark import (
     jobs_to_run,
     main,
     method_settings,
+    offline_updates,
     plan,
     pool_digest,
     pool_summary,
@@ -151,8 +152,10 @@ def test_an_ablation_can_run_some_of_its_variants(tmp_path):
 
 @pytest.mark.parametrize("ablation", sorted(ABLATIONS))
 def test_every_ablation_variant_is_a_valid_hip3(ablation, tmp_path):
+    # The shared start takes 28 global blocks of each vector: midi's (mini's vectors have 18).
+    preset = "midi" if ablation == "start" else "mini"
     for name, overrides in ABLATIONS[ablation].items():
-        settings = preset_settings("Hopper-v4", "mini", tuple(sorted(overrides.items())))
+        settings = preset_settings("Hopper-v4", preset, tuple(sorted(overrides.items())))
         settings.pop("n_timesteps")
         hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path), **settings)
         for key in overrides:
@@ -163,6 +166,17 @@ def test_every_ablation_variant_is_a_valid_hip3(ablation, tmp_path):
         resolved = {name: preset_settings("Hopper-v4", "mini", tuple(sorted(o.items()))) for name, o in variants}
         assert resolved["bandit=linucb"]["bandit_kwargs"]["omega"] == 1.0
         assert resolved["bandit=ucb"]["bandit_kwargs"] == {}
+
+
+def test_a_shared_start_takes_its_blocks_from_the_vectors_and_keeps_the_budget():
+    grid = preset_settings("Hopper-v4", "midi")
+    shared = preset_settings("Hopper-v4", "midi", (("shared_start_blocks", 140),))
+    assert offline_updates(shared) == offline_updates(grid) == 200_000
+    assert (shared["n_global_blocks"], grid["n_global_blocks"]) == (36 - 28, 36)
+    lineage = shared["shared_start_blocks"] + shared["n_global_blocks"] + 2 * shared["n_local_blocks"]
+    assert lineage * shared["block_steps"] == 152_000
+    with pytest.raises(ValueError, match="would take 28 of each reference vector's 18 global blocks in preset 'mini'"):
+        preset_settings("Hopper-v4", "mini", (("shared_start_blocks", 140),))
 
 
 def test_bad_arguments(tmp_path):

@@ -980,6 +980,67 @@ def test_behaviour_cloning_starts_every_policy_at_the_datas_actions(tmp_path, ho
         assert "bc_steps" not in json.load(file)
 
 
+def test_every_reference_vector_starts_from_the_shared_start_and_then_trains_apart(tmp_path, hopper_dataset, monkeypatch):
+    # No MOSAIC gradient step: every snapshot holds the actor its vector started with.
+    train = MOSAIC.train
+    monkeypatch.setattr(MOSAIC, "train", lambda self, gradient_steps, batch_size=64: None)
+    actors = {}
+    for shared in (0, 2):
+        hip3 = HiP3("Hopper-v4", run_dir=str(tmp_path / f"shared{shared}"), shared_start_blocks=shared, **TINY_HIP3)
+        pool = hip3.learn_offline(hopper_dataset).pool
+        actors[shared] = [
+            torch.cat([p.flatten() for p in MOSAIC.load(io.BytesIO(e.model_bytes), device="cpu").actor.parameters()])
+            for e in pool
+        ]
+    start_dir = tmp_path / "shared2" / "offline" / "start"
+    start = MOSAIC.load(offline_module.finished_start(hip3._shared_start_job(hopper_dataset)), device="cpu")
+    start_actor = torch.cat([p.flatten() for p in start.actor.parameters()])
+    # From the start: every vector's policy is the start's; anew, each vector's own initialization.
+    assert all(torch.equal(actor, start_actor) for actor in actors[2])
+    assert not torch.equal(actors[0][0], actors[0][-1])
+    # The start trains toward the middle vector, global blocks only, and leaves no snapshot in the pool.
+    with open(start_dir / "job.json") as file:
+        recorded = json.load(file)
+    assert recorded["reference_vector"] == [0.5, 0.5] and recorded["n_local_blocks"] == 0
+    assert not os.listdir(start_dir / "snapshots")
+    with open(tmp_path / "shared2" / "offline" / "ref0" / "job.json") as file:
+        assert json.load(file)["start_blocks"] == 2
+    # The default describes its jobs as before the option existed (old run folders resume).
+    with open(tmp_path / "shared0" / "offline" / "ref0" / "job.json") as file:
+        assert "start_blocks" not in json.load(file)
+
+    monkeypatch.setattr(MOSAIC, "train", train)
+    run_dir = str(tmp_path / "trained")
+    hip3 = HiP3("Hopper-v4", run_dir=run_dir, shared_start_blocks=3, **TINY_HIP3).learn_offline(hopper_dataset)
+    per_block = TINY_HIP3["block_steps"]
+    # Each snapshot's updates count its whole lineage: the start's 3 blocks (the first short by learning_starts),
+    # then its vector's 2 global and its local ones, each whole (the refilled buffer is outside the budget).
+    start_updates = MOSAIC.load(offline_module.finished_start(hip3._shared_start_job(hopper_dataset)), device="cpu")._n_updates
+    assert 2 * per_block < start_updates < 3 * per_block
+    steps = {entry.name: entry.step for entry in hip3.pool}
+    assert steps["ref0-plus-0"] == start_updates + (2 + 1) * per_block
+    assert steps["ref1-minus-0"] == start_updates + (2 + 2) * per_block
+    # Trained toward their own vectors, the branches part.
+    branches = [MOSAIC.load(io.BytesIO(e.model_bytes), device="cpu") for e in hip3.pool]
+    observations = torch.as_tensor(hopper_dataset.observations[:64])
+    first, last = (model.actor(observations, deterministic=True) for model in (branches[0], branches[-1]))
+    assert (first - last).abs().max() > 1e-3
+    # In lockstep the branches leave the same start at the same update count.
+    batched = HiP3("Hopper-v4", run_dir=str(tmp_path / "batched"), shared_start_blocks=3, pool_trainer="batched", **TINY_HIP3)
+    assert {entry.name: entry.step for entry in batched.learn_offline(hopper_dataset).pool} == steps
+    # Run again: the finished start is not retrained; another start length in the same folder is refused.
+    stamp = os.stat(os.path.join(run_dir, "offline", "start", "progress.json")).st_mtime_ns
+    HiP3("Hopper-v4", run_dir=run_dir, shared_start_blocks=3, **TINY_HIP3).learn_offline(hopper_dataset)
+    assert os.stat(os.path.join(run_dir, "offline", "start", "progress.json")).st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="other settings"):
+        HiP3("Hopper-v4", run_dir=run_dir, shared_start_blocks=4, **TINY_HIP3).learn_offline(hopper_dataset)
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="shared_start_blocks"):
+            HiP3("Hopper-v4", shared_start_blocks=bad)
+    with pytest.raises(ValueError, match="shared_start_blocks"):
+        LinearScalarizationPool("Hopper-v4", shared_start_blocks=2)
+
+
 def test_critics_start_at_the_datas_mean_returns(tmp_path, hopper_dataset, monkeypatch):
     # No MOSAIC gradient step: every snapshot's critics are where the option started them.
     monkeypatch.setattr(MOSAIC, "train", lambda self, gradient_steps, batch_size=64: None)

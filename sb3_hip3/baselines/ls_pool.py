@@ -33,6 +33,11 @@ class LinearScalarizationPool(HiP3):
             raise ValueError("The LS pool's learners are SACs, which do not train in lockstep: pool_trainer must be 'process'")
         if kwargs.get("critic_init", "zero") != "zero":
             raise ValueError("critic_init starts MOSAIC's two critic pairs; the LS pool's SACs keep SB3's: use 'zero'")
+        if kwargs.get("shared_start_blocks", 0):
+            raise ValueError(
+                "The LS pool's SACs each maximize their own penalized reward, which no one start shares: "
+                "shared_start_blocks must be 0"
+            )
         kwargs["n_reference_vectors"] = len(penalties)
         super().__init__(env_id, **kwargs)
         self.penalties = tuple(float(penalty) for penalty in penalties)

@@ -109,6 +109,12 @@ ABLATIONS: dict[str, dict[str, dict[str, Any]]] = {
     # Alg. 1 line 6: SB3's initialization or P3's behaviour cloning. 10,000 steps: on Hopper medium-replay at 128 units
     # the held-out squared error is within 5 % of its 20,000-step value (25 s on one core; behaviour_cloning.md).
     "init": {"init=sb3": {}, "init=bc": {"bc_steps": 10_000}},
+    # Alg. 1 line 6 once more: each vector anew, or every vector branching from one policy trained toward the middle
+    # vector with most of the budget (the budget kept: the start's blocks come out of the vectors' global blocks). At
+    # midi 140 of the 200 blocks: each vector 8 global and 4 local blocks, so each pool policy's lineage holds 152,000
+    # updates against the grid's 40,000 (one vector with the whole budget climbs online, 40,000 do not:
+    # midi-ablation-pool/FINDINGS.md). A preset whose vectors have 28 global blocks or fewer (mini's 18) refuses it.
+    "start": {"start=own": {}, "start=shared 140": {"shared_start_blocks": 140}},
     # Alg. 1 line 12's snapshots: the last weights, or a Polyak average of the actor over its last ~100 / ~500 steps
     # (one vector's snapshots a block apart differ in real return about as much as the pool: pool_noise.md).
     "snapshot": {

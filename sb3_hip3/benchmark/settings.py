@@ -70,6 +70,7 @@ NEUTRAL_SETTINGS: dict[str, Any] = {
     "topk_finalists": 0,
     "topk_finalist_episodes": 2,
     "bc_steps": 0,
+    "shared_start_blocks": 0,
     "snapshot_averaging": 0.0,
     "pool_trainer": "process",
     "critic_init": "zero",
@@ -142,13 +143,25 @@ def preset_settings(env_id: str, preset: str, overrides: Iterable[tuple[str, Any
         # Table 9: the offline budget is fixed and split evenly over the reference vectors.
         default_n = load_hyperparams("hip3", env_id, preset=preset)["n_reference_vectors"]
         settings["n_global_blocks"] = max(1, round(settings["n_global_blocks"] * default_n / settings["n_reference_vectors"]))
+    shared = settings.get("shared_start_blocks", 0)
+    if shared and "shared_start_blocks" in dict(overrides):
+        # The same budget: the shared start's blocks come out of every vector's global blocks.
+        taken = round(shared / settings["n_reference_vectors"])
+        if taken >= settings["n_global_blocks"]:
+            raise ValueError(
+                f"shared_start_blocks={shared} would take {taken} of each reference vector's "
+                f"{settings['n_global_blocks']} global blocks in preset {preset!r}: at most "
+                f"{(settings['n_global_blocks'] - 1) * settings['n_reference_vectors']} leave each vector one"
+            )
+        settings["n_global_blocks"] -= taken
     return settings
 
 
 def offline_updates(settings: dict[str, Any]) -> int:
-    """HiP3's offline gradient updates, n (Tg + 2 Tl) Te: the budget of every offline stage."""
+    """HiP3's offline gradient updates, (S + n (Tg + 2 Tl)) Te with S the shared start's blocks: every offline budget."""
     per_vector = settings["n_global_blocks"] + 2 * settings["n_local_blocks"]
-    return settings["n_reference_vectors"] * per_vector * settings["block_steps"]
+    blocks = settings.get("shared_start_blocks", 0) + settings["n_reference_vectors"] * per_vector
+    return blocks * settings["block_steps"]
 
 
 def budget(settings: dict[str, Any]) -> dict[str, int]:

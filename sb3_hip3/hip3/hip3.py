@@ -41,6 +41,7 @@ from sb3_hip3.hip3.finetune import HierarchicalSAC, UtilityFn, held_choice_retur
 from sb3_hip3.hip3.fqe import fitted_q_evaluation
 from sb3_hip3.hip3.offline import (
     ReferenceVectorJob,
+    finished_start,
     job_to_dict,
     read_progress,
     run_reference_vector_job,
@@ -157,8 +158,12 @@ def _check_topk_finalists(topk_method: str, finalists: int, finalist_episodes: i
         raise ValueError("topk_finalists is a second stage of the real rollouts' selection: needs topk_method='online'")
 
 
-def _check_pool_training(bc_steps: int, snapshot_averaging: float, pool_trainer: str, critic_init: str) -> None:
+def _check_pool_training(
+    bc_steps: int, shared_start_blocks: int, snapshot_averaging: float, pool_trainer: str, critic_init: str
+) -> None:
     """A clear error for each setting of how the reference vectors train that is out of range or cannot combine."""
+    if isinstance(shared_start_blocks, bool) or not isinstance(shared_start_blocks, int) or shared_start_blocks < 0:
+        raise ValueError(f"shared_start_blocks counts the shared start's blocks, an integer >= 0: got {shared_start_blocks!r}")
     if critic_init not in CRITIC_INITS:
         raise ValueError(f"critic_init must be one of {CRITIC_INITS}, got {critic_init!r}")
     if bc_steps < 0:
@@ -299,7 +304,17 @@ class HiP3:
     :param bc_steps: Algorithm 1 line 6, "Initialize a policy", which the paper leaves open: 0 keeps SB3's
         initialization; n > 0 starts every reference vector's policy from n steps of behaviour cloning on the
         dataset (least squares on the mean action, :func:`~sb3_hip3.common.behaviour_cloning.behaviour_clone`; P3
-        starts its policies from behaviour cloning too), on top of the offline budget.
+        starts its policies from behaviour cloning too), on top of the offline budget. With ``shared_start_blocks``
+        the shared start is the policy cloned.
+    :param shared_start_blocks: line 6 again: 0 starts each reference vector's policy anew; n > 0 first trains one
+        MOSAIC policy ``n`` blocks toward the middle vector ``((tau_a + tau_b) / 2, (tau_a + tau_b) / 2)`` (in
+        ``<run_dir>/offline/start``, resumable as a vector's job) and starts every vector's policy from it: its
+        weights, critics, temperature and optimizer states, a fresh replay buffer, the vector's own seed. Each pool
+        policy's lineage is then ``n + n_global_blocks + 2 n_local_blocks`` blocks long, and the offline stage trains
+        ``n + n_reference_vectors (n_global_blocks + 2 n_local_blocks)`` blocks (to keep a budget, take ``n /
+        n_reference_vectors`` from ``n_global_blocks``, as the benchmark's ``start`` ablation does). Not in the paper:
+        at ``midi`` the offline updates one policy receives decide whether its fine-tuned copy climbs online, and 5
+        vectors give each a fifth of them (``benchmarks/results/midi-ablation-pool/FINDINGS.md``).
     :param snapshot_averaging: rate in [0, 1] of a Polyak average of each reference vector's actor weights, updated
         after every actor step, that its snapshots hold (and are scored with) in place of the last weights, training
         going on from the last ones (:class:`~sb3_hip3.hip3.offline.ActorAverage`); 0 (Alg. 1 line 12): the last
@@ -385,6 +400,7 @@ class HiP3:
         deployment_window: int = 10,
         deployment_choice: str = "bandit",
         bc_steps: int = 0,
+        shared_start_blocks: int = 0,
         snapshot_averaging: float = 0.0,
         pool_trainer: str = "process",
         critic_init: str = "zero",
@@ -431,7 +447,7 @@ class HiP3:
         if deployment_choice != "bandit" and not keep_pool_policies:
             raise ValueError(f"deployment_choice={deployment_choice!r} ranks kept pool policies: needs keep_pool_policies")
         check_executor(executor)
-        _check_pool_training(bc_steps, snapshot_averaging, pool_trainer, critic_init)
+        _check_pool_training(bc_steps, shared_start_blocks, snapshot_averaging, pool_trainer, critic_init)
         if online_objective not in ONLINE_OBJECTIVES:
             raise ValueError(f"online_objective must be one of {ONLINE_OBJECTIVES}, got {online_objective!r}")
         if n_online_policies > n_offline_policies:
@@ -473,6 +489,7 @@ class HiP3:
         self.deployment_test_every, self.deployment_window = deployment_test_every, deployment_window
         self.deployment_choice = deployment_choice
         self.bc_steps = bc_steps
+        self.shared_start_blocks = shared_start_blocks
         self.snapshot_averaging = snapshot_averaging
         self.pool_trainer = pool_trainer
         self.critic_init = critic_init
@@ -530,7 +547,12 @@ class HiP3:
             self.ensemble, dataset, self.gamma, self.kappa, self.seed
         )
         vectors = reference_vectors(self.n_reference_vectors, self.tau_a, self.tau_b)
-        jobs = self._offline_jobs(vectors, dataset)
+        start_path = None
+        if self.shared_start_blocks > 0:
+            start = self._shared_start_job(dataset)
+            self._run_jobs([start], progress_bar, desc="shared start blocks", alone=True)
+            start_path = finished_start(start)
+        jobs = self._offline_jobs(vectors, dataset, start_path)
         records = self._run_jobs(jobs, progress_bar)
         self.pool = self._select_offline_policies(records)
         if self.topk_method == "fqe":
@@ -628,15 +650,70 @@ class HiP3:
         if not os.path.exists(fingerprint_path):
             write_text_atomically(fingerprint_path, json.dumps(fingerprint, indent=2))
 
-    def _offline_jobs(self, vectors: np.ndarray, dataset: OfflineDataset) -> list[ReferenceVectorJob]:
-        """Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-."""
+    def _offline_jobs(
+        self, vectors: np.ndarray, dataset: OfflineDataset, start_path: str | None = None
+    ) -> list[ReferenceVectorJob]:
+        """
+        Lines 4-8: one job per reference vector v_i, with its neighbours v_i+ and v_i-; each starts from the learner
+        at ``start_path`` (the shared start), or anew.
+        """
+        fields = self._job_fields(dataset)
+        if start_path is not None:
+            # The lineage's initialization (and its behaviour cloning) is the shared start's.
+            fields.update(start_path=start_path, start_blocks=self.shared_start_blocks, bc_steps=0, actions_path=None)
+        jobs = []
+        for i, vector in enumerate(vectors):
+            plus, minus = neighbour_vectors(vector, self.epsilon)
+            job = ReferenceVectorJob(
+                index=i,
+                reference_vector=(float(vector[0]), float(vector[1])),
+                plus=(float(plus[0]), float(plus[1])),
+                minus=(float(minus[0]), float(minus[1])),
+                job_dir=os.path.join(self._jobs_dir(), f"ref{i}"),
+                n_global_blocks=self.n_global_blocks,
+                n_local_blocks=self.n_local_blocks,
+                seed=None if self.seed is None else self.seed + 1000 * (i + 1),
+                **fields,
+                **self._job_overrides(i),
+            )
+            self._claim_job_dir(job)
+            jobs.append(job)
+        return jobs
+
+    def _shared_start_job(self, dataset: OfflineDataset) -> ReferenceVectorJob:
+        """
+        The shared start (``shared_start_blocks``): one MOSAIC policy trained toward the middle reference vector,
+        global blocks only (no snapshot), with the run's own seed (the vectors' are ``seed + 1000 (i + 1)``).
+        """
+        middle = reference_vectors(1, self.tau_a, self.tau_b)[0]
+        vector = (float(middle[0]), float(middle[1]))
+        job = ReferenceVectorJob(
+            index=-1,
+            reference_vector=vector,
+            plus=vector,
+            minus=vector,
+            job_dir=os.path.join(self._jobs_dir(), "start"),
+            n_global_blocks=self.shared_start_blocks,
+            n_local_blocks=0,
+            seed=self.seed,
+            **self._job_fields(dataset),
+        )
+        self._claim_job_dir(job)
+        return job
+
+    def _jobs_dir(self) -> str:
         # A Ray worker on another node does not share this process's working folder: it needs absolute paths.
         run_dir = os.path.abspath(self.run_dir) if self.executor == "ray" else self.run_dir
-        start_states_path = os.path.join(run_dir, "model", "start_states.npy")
+        return os.path.join(run_dir, "offline")
+
+    def _job_fields(self, dataset: OfflineDataset) -> dict[str, Any]:
+        """The :class:`ReferenceVectorJob` fields every job of the offline stage shares (its data, model and learner)."""
+        model_dir = os.path.join(os.path.dirname(self._jobs_dir()), "model")
+        start_states_path = os.path.join(model_dir, "start_states.npy")
         if not os.path.exists(start_states_path):
             with atomic_path(start_states_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.observations)
-        actions_path = os.path.join(run_dir, "model", "dataset_actions.npy")
+        actions_path = os.path.join(model_dir, "dataset_actions.npy")
         if self.bc_steps and not os.path.exists(actions_path):
             with atomic_path(actions_path) as tmp, open(tmp, "wb") as file:
                 np.save(file, dataset.actions)
@@ -663,37 +740,22 @@ class HiP3:
             mosaic_kwargs["initial_q"] = dataset_mean_returns(
                 self.ensemble, dataset, self.objective_scale, self.kappa_value, self.seed
             )
-        jobs = []
-        for i, vector in enumerate(vectors):
-            plus, minus = neighbour_vectors(vector, self.epsilon)
-            job = ReferenceVectorJob(
-                index=i,
-                reference_vector=(float(vector[0]), float(vector[1])),
-                plus=(float(plus[0]), float(plus[1])),
-                minus=(float(minus[0]), float(minus[1])),
-                job_dir=os.path.join(run_dir, "offline", f"ref{i}"),
-                ensemble_path=os.path.join(run_dir, "model", "ensemble.pt"),
-                start_states_path=start_states_path,
-                bc_steps=self.bc_steps,
-                actions_path=actions_path if self.bc_steps else None,
-                snapshot_averaging=self.snapshot_averaging,
-                env_id=self.env_id,
-                n_global_blocks=self.n_global_blocks,
-                n_local_blocks=self.n_local_blocks,
-                block_steps=self.block_steps,
-                rollout_length=self.offline_rollout_length,
-                rollout_batch_size=self.offline_rollout_batch_size,
-                n_model_eval_rollouts=self.n_model_eval_rollouts,
-                model_eval_horizon=self.model_eval_horizon,
-                mosaic_kwargs=mosaic_kwargs,
-                log_formats=self.log_formats,
-                seed=None if self.seed is None else self.seed + 1000 * (i + 1),
-                device=self.device,
-                **self._job_overrides(i),
-            )
-            self._claim_job_dir(job)
-            jobs.append(job)
-        return jobs
+        return {
+            "ensemble_path": os.path.join(model_dir, "ensemble.pt"),
+            "start_states_path": start_states_path,
+            "bc_steps": self.bc_steps,
+            "actions_path": actions_path if self.bc_steps else None,
+            "snapshot_averaging": self.snapshot_averaging,
+            "env_id": self.env_id,
+            "block_steps": self.block_steps,
+            "rollout_length": self.offline_rollout_length,
+            "rollout_batch_size": self.offline_rollout_batch_size,
+            "n_model_eval_rollouts": self.n_model_eval_rollouts,
+            "model_eval_horizon": self.model_eval_horizon,
+            "mosaic_kwargs": mosaic_kwargs,
+            "log_formats": self.log_formats,
+            "device": self.device,
+        }
 
     def _job_overrides(self, index: int) -> dict[str, Any]:
         """Extra :class:`ReferenceVectorJob` fields of job ``index``: none for HiP3; a baseline's learner and reward."""
@@ -714,20 +776,24 @@ class HiP3:
             return
         write_text_atomically(path, json.dumps(description, indent=2))
 
-    def _run_jobs(self, jobs: list[ReferenceVectorJob], progress_bar: bool) -> list[dict[str, Any]]:
+    def _run_jobs(
+        self, jobs: list[ReferenceVectorJob], progress_bar: bool, desc: str = "offline blocks", alone: bool = False
+    ) -> list[dict[str, Any]]:
         """
         Lines 5-12 for every v_i: in parallel processes when ``n_jobs > 1``, as Ray tasks with ``executor="ray"``
-        (each a job, or with ``pool_trainer="batched"`` a lockstep group of jobs), with a progress bar over blocks.
+        (each a job, or with ``pool_trainer="batched"`` a lockstep group of jobs unless ``alone``), with a progress
+        bar over blocks named ``desc``.
         """
         total_blocks = sum(len(job.plan()) for job in jobs)
-        bar = tqdm(total=total_blocks, desc="offline blocks", unit="block", disable=not progress_bar)
+        bar = tqdm(total=total_blocks, desc=desc, unit="block", disable=not progress_bar)
 
         def blocks_done() -> int:
             return sum(read_progress(job.job_dir)["blocks_done"] for job in jobs)
 
         bar.update(blocks_done())
         in_this_process = self.n_jobs == 1 and self.executor == "process"
-        if self.pool_trainer == "batched" and in_this_process:
+        batched = self.pool_trainer == "batched" and not alone
+        if batched and in_this_process:
             records = run_reference_vector_jobs_in_lockstep(jobs, on_block=lambda: bar.update(blocks_done() - bar.n))
             bar.close()
             return records
@@ -738,7 +804,7 @@ class HiP3:
                 bar.update(blocks_done() - bar.n)
             bar.close()
             return records
-        if self.pool_trainer == "batched":
+        if batched:
             groups = [jobs[first :: self.n_jobs] for first in range(min(self.n_jobs, len(jobs)))]
             calls = [partial(run_reference_vector_jobs_in_lockstep, group) for group in groups]
         else:

@@ -67,6 +67,11 @@ class ReferenceVectorJob:
     :param snapshot_averaging: rate in [0, 1] of a Polyak average of the actor's weights, updated after every actor
         step (:class:`ActorAverage`), that the snapshots hold and are scored with in place of the last weights; the
         training goes on from the last ones. 0: the snapshots are the last weights (Alg. 1 line 12).
+    :param start_path: line 6's initialization from a trained learner: the SB3 zip (of ``algorithm``) the job's
+        learner starts from, its weights, critics, temperature, optimizer states and update count; its replay buffer
+        is refilled with ``learning_starts`` fresh model steps, as a resumed job's. ``None``: a new learner.
+    :param start_blocks: the blocks the learner at ``start_path`` was trained (recorded with the job, so that a run
+        folder with another start is refused); 0 without a start.
     """
 
     index: int
@@ -90,6 +95,8 @@ class ReferenceVectorJob:
     bc_steps: int = 0
     actions_path: str | None = None
     snapshot_averaging: float = 0.0
+    start_path: str | None = None
+    start_blocks: int = 0
     log_formats: tuple[str, ...] = ("csv",)
     seed: int | None = None
     device: str = "auto"
@@ -271,19 +278,26 @@ class _OpenJob:
             # constructor's signature names.
             accepted = inspect.signature(algorithm.__init__).parameters
             kwargs = {key: value for key, value in kwargs.items() if key in accepted}
-        if progress["blocks_done"] > 0:
+        resumed = progress["blocks_done"] > 0
+        if resumed:
             self.model = algorithm.load(os.path.join(job.job_dir, progress["checkpoint"]), env=env, device=job.device)
+        elif job.start_path is not None:
+            self.model = algorithm.load(job.start_path, env=env, device=job.device)
+            # The start's generators stood where its own run left them: this job draws from its own seed.
+            if seed is not None:
+                self.model.set_random_seed(seed)
         else:
             self.model = algorithm("MlpPolicy", env, seed=seed, device=job.device, **kwargs)
-        self.model.set_logger(job_logger(os.path.join(job.job_dir, "logs"), job.log_formats, progress["blocks_done"] > 0))
-        if progress["blocks_done"] == 0 and job.bc_steps > 0:
+        self.model.set_logger(job_logger(os.path.join(job.job_dir, "logs"), job.log_formats, resumed))
+        if not resumed and job.start_path is None and job.bc_steps > 0:
             _clone_behaviour(self.model, job, start_states)
         # Not checkpointed: a resumed job averages from its checkpoint's weights.
         self.average = ActorAverage(self.model.actor, job.snapshot_averaging) if job.snapshot_averaging > 0 else None
-        if progress["blocks_done"] > 0:
-            # The replay buffer is not checkpointed: refill it with learning_starts fresh model steps, outside the
-            # next block's budget, so that a resumed block trains as many updates as an uninterrupted one (and jobs
-            # resumed at different blocks stand at the same update count, as lockstep training needs).
+        if resumed or job.start_path is not None:
+            # The replay buffer is not checkpointed (nor a start's): refill it with learning_starts fresh model
+            # steps, outside the next block's budget, so that a resumed block trains as many updates as an
+            # uninterrupted one (and jobs resumed at different blocks stand at the same update count, as lockstep
+            # training needs).
             refill = job.mosaic_kwargs.get("learning_starts", 100)
             self.model.learning_starts = self.model.num_timesteps + refill
             self.model.learn(refill, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
@@ -400,6 +414,18 @@ def _clone_behaviour(model: SAC, job: ReferenceVectorJob, observations: np.ndarr
     model.logger.dump(0)
 
 
+def finished_start(job: ReferenceVectorJob) -> str:
+    """
+    The learner a finished job (one trained as a shared start: global blocks only) ends with: its last checkpoint.
+
+    :raises RuntimeError: if the job has not trained all its blocks.
+    """
+    progress = read_progress(job.job_dir)
+    if progress["blocks_done"] < len(job.plan()):
+        raise RuntimeError(f"{job.job_dir} has trained {progress['blocks_done']} of its {len(job.plan())} blocks")
+    return os.path.join(job.job_dir, progress["checkpoint"])
+
+
 def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str, Any]]:
     return [{**record, "path": os.path.join(job.job_dir, record["path"])} for record in progress["snapshots"]]
 
@@ -410,6 +436,7 @@ def _records(job: ReferenceVectorJob, progress: dict[str, Any]) -> list[dict[str
 _NEUTRAL_FIELDS: dict[str, Any] = {
     "bc_steps": 0,
     "snapshot_averaging": 0.0,
+    "start_blocks": 0,
     "algorithm": f"{MOSAIC.__module__}.{MOSAIC.__qualname__}",
     "reward_fn": None,
     "penalty_coef": None,
@@ -420,6 +447,7 @@ _RUN_ONLY_FIELDS = (
     "ensemble_path",
     "start_states_path",
     "actions_path",
+    "start_path",
     "log_formats",
     "device",
     "n_threads",
